@@ -1,0 +1,22 @@
+"""regionreach_jax: distributed region-reaching control with collision avoidance, in JAX.
+
+Public API::
+
+    import regionreach_jax as rr
+    result = rr.simulate(rr.preset("paper"))
+    result.metrics, result.trajectory, result.event
+"""
+
+from .controller import Config, InitialConditions, Params, State, closed_loop, initial_state
+from .graph import Graph, lambda_min, make_graph
+from .integrate import Carry, Monitors, init_carry, rk4, rollout
+from .metrics import summarize
+from .scenario import Scenario, load_scenario, preset, resolve
+from .simulation import Result, fig1_claims, simulate, theorem_condition
+
+__all__ = [
+    "Carry", "Config", "Graph", "InitialConditions", "Monitors", "Params", "Result", "Scenario",
+    "State", "closed_loop", "fig1_claims", "init_carry", "initial_state", "lambda_min",
+    "load_scenario", "make_graph", "preset", "resolve", "rk4", "rollout", "simulate", "summarize",
+    "theorem_condition",
+]

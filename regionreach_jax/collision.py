@@ -1,0 +1,62 @@
+"""Collision avoidance (MODEL.md eqs. 8-9): the pair potential V_ij and its gradient.
+
+For ``d = |x_i - x_j|``, avoidance radius ``r`` and sensing radius ``R > r``:
+
+    V_ij = (min{0, (d^2 - R^2) / (d^2 - r^2)})^2,      Δω^ij = ∂V_ij / ∂x_i,
+    Δω^ij = 4 (R^2 - r^2)(d^2 - R^2) / (d^2 - r^2)^3 (x_i - x_j)    for r < d < R,
+
+and ``Δω^ij = 0`` for ``d >= R`` (reading [C1]) and, by [C8], for ``d <= r`` (reaching it is
+an event reported by the integrator, never a silent state). ``V`` depends on ``x`` only
+through ``s = d^2``, so the force is ``2 V'(s) (x_i - x_j)``: no square root, finite
+gradients even where two robots coincide.
+
+This module holds the all-pairs lift (``O(N^2)``, right for small swarms).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def pair_potential(s, r, R) -> jax.Array:
+    """``V_ij`` as a function of the squared distance ``s``; 0 outside ``r^2 < s < R^2``."""
+    inside = (s > r**2) & (s < R**2)
+    safe_s = jnp.where(inside, s, 0.5 * (r**2 + R**2))  # double-where: finite gradients
+    ratio = (safe_s - R**2) / (safe_s - r**2)
+    return jnp.where(inside, jnp.minimum(0.0, ratio) ** 2, 0.0)
+
+
+def pair_force(diff, r, R) -> jax.Array:
+    """``Δω^ij = ∂V_ij/∂x_i`` for ``diff = x_i - x_j`` (``[2]``)."""
+    s = jnp.sum(diff**2)
+    return 2.0 * jax.grad(pair_potential)(s, r, R) * diff
+
+
+def pairwise_differences(x) -> jax.Array:
+    """``[N, N, 2]`` array of ``x_i - x_j``."""
+    return x[:, None, :] - x[None, :, :]
+
+
+def all_pairs_forces(x, r, R) -> jax.Array:
+    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2]`` (diagonal terms are 0 by [C8])."""
+    diff = pairwise_differences(x)
+    forces = jax.vmap(jax.vmap(pair_force, (0, None, None)), (0, None, None))(diff, r, R)
+    return jnp.sum(forces, axis=1)
+
+
+def squared_distances(x) -> jax.Array:
+    """``[N, N]`` squared pairwise distances with ``+inf`` on the diagonal."""
+    s = jnp.sum(pairwise_differences(x) ** 2, axis=-1)
+    return jnp.where(jnp.eye(x.shape[0], dtype=bool), jnp.inf, s)
+
+
+def closest_pairs(x, threshold2):
+    """Smallest squared pairwise distance and the robots within ``sqrt(threshold2)`` of another.
+
+    Returns:
+      ``(min_s, close)``: ``[]`` smallest ``d^2`` and ``[N]`` bool mask of robots having a
+      partner at ``d^2 <= threshold2``.
+    """
+    s = squared_distances(x)
+    return jnp.min(s), jnp.any(s <= threshold2, axis=1)

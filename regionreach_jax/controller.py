@@ -1,0 +1,247 @@
+"""The closed loop of MODEL.md (eqs. 10-18) as one vector field ``(t, state, params) -> rate``.
+
+Symbols (robot ``i``; all sums over graph edges, see :mod:`regionreach_jax.graph`):
+
+======================  ===========================================================
+``z``  (``x̂_0^i``)      estimate of the region reference ``x_0``
+``w``                   estimate of ``ẋ_0``
+``e``                   ``Σ_j a_ij (z_i - z_j) + a_i0 (z_i - x_0)``          (eq. 13)
+``u``                   ``Σ_j a_ij (w_i - w_j) + a_i0 (w_i - ẋ_0) = ė_i``
+``rho``                 ``ρ_i = exp(-η I_i)``, ``İ_i = Σ_j a_ij |w_i - w_j|`` [C2], [C9]
+``w_dot``               ``ẇ_i = -γ u_i - (1/ρ_i) Δω_i``                      (eq. 16)
+``alpha_dot``           ``α̇_i = -α_i e_i · (Δω_i + Δξ̂_i + (v_i - w_i))``     (eq. 17) [C7]
+``beta_dot``            ``β̇_i = -β_i (Δω_i + e_i) · Δξ̂_i``                   (eq. 18) [C6]
+``v_r``                 ``w_i - α_i e_i - β_i Δξ̂_i``                         (eq. 10)
+``a_r``                 ``ẇ_i - α_i u_i - α̇_i e_i - β_i dΔξ̂_i/dt - β̇_i Δξ̂_i`` (eq. 11)
+``s``                   ``v_i - v_ri``                                          (eq. 12)
+``tau``                 ``Y_i(x, v, a_r, v_r) θ̂_i - K s - e - Δξ̂ - Δω``      (eq. 14)
+``theta_hat_dot``       ``-Γ Y_i^T s``                                          (eq. 15)
+======================  ===========================================================
+
+The robot's acceleration uses the TRUE ``θ_i``: ``v̇ = M^{-1}(τ - C v - D v - g)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from . import collision, regions, robots
+from .graph import Graph, neighbor_sum
+
+RHO_MODES = ("neighbors", "with_region")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class State:
+    """What evolves: 15 numbers per robot for the two-link model (``p = 2``, ``dim θ = 4``).
+
+    Attributes:
+      x: ``[N, 2]`` positions.            v: ``[N, 2]`` velocities ``ẋ_i``.
+      theta_hat: ``[N, P]`` estimates ``θ̂_i``.
+      z: ``[N, 2]`` region estimates ``x̂_0^i``.   w: ``[N, 2]`` estimates of ``ẋ_0``.
+      alpha, beta: ``[N]`` adaptive gains.       I: ``[N]`` the integral inside ``ρ_i``.
+    """
+
+    x: jax.Array
+    v: jax.Array
+    theta_hat: jax.Array
+    z: jax.Array
+    w: jax.Array
+    alpha: jax.Array
+    beta: jax.Array
+    I: jax.Array
+
+
+STATE_FIELDS = tuple(f.name for f in dataclasses.fields(State))
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class InitialConditions:
+    """Initial values; ``α_i(0) = alpha0``, ``β_i(0) = beta0``, ``I_i(0) = 0`` come from gains.
+
+    Attributes:
+      x0, v0, z0, w0: ``[N, 2]``.   theta_hat0: ``[N, P]``.
+    """
+
+    x0: jax.Array
+    v0: jax.Array
+    theta_hat0: jax.Array
+    z0: jax.Array
+    w0: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Params:
+    """Every number that may be swept or differentiated (arrays only: no retrace on change).
+
+    Attributes:
+      theta: ``[N, P]`` true robot parameters ``θ_i``.
+      K: ``[2]`` diagonal of ``K_i``.      Gamma: ``[P]`` diagonal of ``Γ_i``.
+      gamma, eta: ``[]``.                   alpha0, beta0: ``[]`` initial adaptive gains.
+      r, R: ``[]`` avoidance and sensing radii.
+      region: constraint sizes, offsets and ``l_k``.   reference: ``x_0(t)`` parameters.
+      graph: edge weights ``a_ij`` and pinning weights ``a_i0``.
+      init: initial conditions.
+      divergence_threshold: ``[]``; any ``|state entry|`` above it counts as diverged.
+    """
+
+    theta: jax.Array
+    K: jax.Array
+    Gamma: jax.Array
+    gamma: jax.Array
+    eta: jax.Array
+    alpha0: jax.Array
+    beta0: jax.Array
+    r: jax.Array
+    R: jax.Array
+    region: regions.RegionParams
+    reference: regions.ReferenceParams
+    graph: Graph
+    init: InitialConditions
+    divergence_threshold: jax.Array
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """Static structure (hashable; changing it recompiles).
+
+    Attributes:
+      num_robots: N.
+      robot_model: ``"two_link"`` or ``"double_integrator"``.
+      shapes: region constraint shapes, one per ``l_k``.
+      reference: ``"sine"`` or ``"static"``.
+      rho_mode: [C2] ``"neighbors"`` (paper) or ``"with_region"``.
+      dt: RK4 step.   num_steps: steps to ``t_final``.   save_every: steps between saves.
+    """
+
+    num_robots: int
+    robot_model: str = "two_link"
+    shapes: tuple[str, ...] = ("circle",)
+    reference: str = "sine"
+    rho_mode: str = "neighbors"
+    dt: float = 1e-3
+    num_steps: int = 30_000
+    save_every: int = 10
+
+    @property
+    def model(self) -> robots.RobotModel:
+        return robots.get_model(self.robot_model)
+
+
+class Aux(NamedTuple):
+    """By-products of one vector-field evaluation, for monitors and metrics.
+
+    Attributes:
+      tau: ``[N, 2]`` control inputs.   rho: ``[N]`` adaptive weights ``ρ_i``.
+    """
+
+    tau: jax.Array
+    rho: jax.Array
+
+
+def initial_state(params: Params) -> State:
+    """``State`` at ``t = 0`` from the initial conditions and ``α(0)``, ``β(0)``."""
+    ic = params.init
+    ones = jnp.ones(ic.x0.shape[0], dtype=ic.x0.dtype)
+    return State(
+        x=ic.x0,
+        v=ic.v0,
+        theta_hat=ic.theta_hat0,
+        z=ic.z0,
+        w=ic.w0,
+        alpha=params.alpha0 * ones,
+        beta=params.beta0 * ones,
+        I=0.0 * ones,
+    )
+
+
+def _safe_norm(x):
+    """Euclidean norm over the last axis with a finite (zero) gradient at 0 (double-where)."""
+    s = jnp.sum(x**2, axis=-1)
+    nonzero = s > 0
+    return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, s, 1.0)), 0.0)
+
+
+def closed_loop(cfg: Config):
+    """The closed-loop vector field for a configuration.
+
+    Returns:
+      ``vector_field(t, state, params) -> (rate, aux)`` where ``rate`` is a :class:`State`
+      of time derivatives and ``aux`` an :class:`Aux`.
+    """
+    model = cfg.model
+    if cfg.rho_mode not in RHO_MODES:
+        raise ValueError(f"unknown rho_mode {cfg.rho_mode!r}; expected one of {RHO_MODES}")
+
+    def attraction(x, z, v, w, region):
+        return regions.attraction(cfg.shapes, region, x, z, v, w)
+
+    def robot_control(x, v, theta_hat, theta, w_dot, v_r, a_r, K, Gamma, corrective):
+        """Eqs. 12, 14, 15 and the true dynamics for one robot."""
+        s = v - v_r
+        Y = robots.regressor(model, x, v, a_r, v_r)
+        tau = Y @ theta_hat - K * s - corrective
+        theta_hat_dot = -Gamma * (Y.T @ s)
+        v_dot = robots.acceleration(model, theta, x, v, tau)
+        return tau, theta_hat_dot, v_dot
+
+    def vector_field(t, state: State, params: Params):
+        x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
+        graph = params.graph
+        pin = graph.pin[:, None]
+
+        e = neighbor_sum(graph, state.z) + pin * (state.z - x0)
+        u = neighbor_sum(graph, state.w) + pin * (state.w - xd0)
+        I_dot = neighbor_sum(graph, state.w, lambda own, other: _safe_norm(own - other))
+        if cfg.rho_mode == "with_region":
+            I_dot = I_dot + graph.pin * _safe_norm(state.w - xd0)
+
+        d_omega = collision.all_pairs_forces(state.x, params.r, params.R)
+        d_xi, d_xi_rate = jax.vmap(attraction, (0, 0, 0, 0, None))(
+            state.x, state.z, state.v, state.w, params.region
+        )
+
+        # [C8]: (1/ρ) Δω is 0 wherever Δω is 0, so an overflowing exp(η I) cannot make 0 * inf.
+        coupled = jnp.any(d_omega != 0, axis=-1)
+        inv_rho = jnp.exp(params.eta * jnp.where(coupled, state.I, 0.0))
+        rho = jnp.exp(-params.eta * state.I)
+        w_dot = -params.gamma * u - inv_rho[:, None] * d_omega
+
+        alpha, beta = state.alpha, state.beta
+        alpha_dot = -alpha * jnp.sum(e * (d_omega + d_xi + (state.v - state.w)), axis=-1)
+        beta_dot = -beta * jnp.sum((d_omega + e) * d_xi, axis=-1)
+
+        v_r = state.w - alpha[:, None] * e - beta[:, None] * d_xi
+        a_r = (
+            w_dot
+            - alpha[:, None] * u
+            - alpha_dot[:, None] * e
+            - beta[:, None] * d_xi_rate
+            - beta_dot[:, None] * d_xi
+        )
+        tau, theta_hat_dot, v_dot = jax.vmap(
+            robot_control, (0, 0, 0, 0, 0, 0, 0, None, None, 0)
+        )(
+            state.x, state.v, state.theta_hat, params.theta, w_dot, v_r, a_r,
+            params.K, params.Gamma, e + d_xi + d_omega,
+        )
+        rate = State(
+            x=state.v,
+            v=v_dot,
+            theta_hat=theta_hat_dot,
+            z=state.w,
+            w=w_dot,
+            alpha=alpha_dot,
+            beta=beta_dot,
+            I=I_dot,
+        )
+        return rate, Aux(tau=tau, rho=rho)
+
+    return vector_field

@@ -1,0 +1,212 @@
+"""The communication graph: an undirected weighted graph over robots plus pinning weights.
+
+Paper symbols (MODEL.md "Graph"):
+
+* ``a_ij = a_ji >= 0``: edge weights between robots ``i`` and ``j`` (``a_ii = 0``).
+* ``a_i0 >= 0``: pinning weight; ``a_i0 > 0`` means robot ``i`` measures the region itself.
+* ``L + Λ``: the graph Laplacian plus ``diag(a_i0)``; its smallest eigenvalue enters the
+  theorem's sufficient condition ``η >= δ0 / λ_min(L + Λ)``.
+
+The graph is stored as a *directed* edge list holding each undirected edge twice, so sums
+over neighbours are one ``jax.ops.segment_sum`` over edges (no dense ``N x N`` matrix):
+``Σ_j a_ij (q_i - q_j) = segment_sum(a * (q[receivers] - q[senders]), receivers, N)``.
+
+Builders and validation run on the host in NumPy/SciPy (they are structure, not physics).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+import scipy.sparse.linalg
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Graph:
+    """Edge list of an undirected graph (each edge in both directions) plus pinning weights.
+
+    Attributes:
+      senders: ``[E]`` int32, the ``j`` of each directed edge ``i <- j``.
+      receivers: ``[E]`` int32, the ``i`` of each directed edge.
+      weights: ``[E]`` float, ``a_ij`` (the same value on both directions of an edge).
+      pin: ``[N]`` float, ``a_i0``.
+    """
+
+    senders: jax.Array
+    receivers: jax.Array
+    weights: jax.Array
+    pin: jax.Array
+
+    @property
+    def num_robots(self) -> int:
+        return self.pin.shape[-1]
+
+
+def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - other) -> jax.Array:
+    """``Σ_j a_ij fn(q_i, q_j)`` for every robot ``i``, as one segment sum over edges.
+
+    Args:
+      graph: the communication graph.
+      values: ``[N, ...]`` per-robot quantity ``q``.
+      fn: pairwise term; the default gives the Laplacian action ``Σ_j a_ij (q_i - q_j)``.
+
+    Returns:
+      ``[N, ...]`` array of neighbour sums.
+    """
+    own = values[graph.receivers]
+    other = values[graph.senders]
+    term = fn(own, other)
+    weights = graph.weights.reshape(graph.weights.shape + (1,) * (term.ndim - 1))
+    return jax.ops.segment_sum(
+        weights * term, graph.receivers, num_segments=graph.num_robots, indices_are_sorted=True
+    )
+
+
+# ----------------------------------------------------------------------------- builders
+# Each builder returns an undirected edge array ``[M, 3]`` of rows ``(i, j, a_ij)`` with i < j.
+
+
+def ring_edges(num_robots: int, weight: float = 1.0) -> np.ndarray:
+    """Cycle 0-1-...-(N-1)-0 (for N = 2 a single edge; N = 1 has no edges)."""
+    if num_robots < 3:
+        return path_edges(num_robots, weight)
+    i = np.arange(num_robots)
+    j = (i + 1) % num_robots
+    return _as_edges(np.minimum(i, j), np.maximum(i, j), weight)
+
+
+def path_edges(num_robots: int, weight: float = 1.0) -> np.ndarray:
+    """Path 0-1-...-(N-1)."""
+    i = np.arange(num_robots - 1)
+    return _as_edges(i, i + 1, weight)
+
+
+def complete_edges(num_robots: int, weight: float = 1.0) -> np.ndarray:
+    """Every pair connected."""
+    i, j = np.triu_indices(num_robots, k=1)
+    return _as_edges(i, j, weight)
+
+
+def star_edges(num_robots: int, weight: float = 1.0, center: int = 0) -> np.ndarray:
+    """Robot ``center`` connected to every other robot."""
+    others = np.array([k for k in range(num_robots) if k != center], dtype=np.int64)
+    hub = np.full_like(others, center)
+    return _as_edges(np.minimum(hub, others), np.maximum(hub, others), weight)
+
+
+def _as_edges(i, j, weight) -> np.ndarray:
+    i = np.asarray(i, dtype=np.float64)
+    return np.stack([i, np.asarray(j, dtype=np.float64), np.broadcast_to(weight, i.shape)], axis=1)
+
+
+BUILDERS = {"ring": ring_edges, "path": path_edges, "complete": complete_edges, "star": star_edges}
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def make_graph(num_robots: int, edges, pin, *, dtype=None, field: str = "graph") -> Graph:
+    """Validate an undirected edge list and pinning weights and build a :class:`Graph`.
+
+    Args:
+      num_robots: N.
+      edges: ``[M, 3]`` rows ``(i, j, a_ij)``, undirected, each pair at most once.
+      pin: ``[N]`` pinning weights ``a_i0``.
+      dtype: float dtype of the weights (default: JAX's default float).
+      field: name used in error messages.
+
+    Raises:
+      ValueError: naming the problem (self-loop, index out of range, negative or duplicate
+        edge, negative pin weight, no pinned robot, disconnected graph).
+    """
+    edges = np.asarray(edges, dtype=np.float64).reshape(-1, 3)
+    pin = np.asarray(pin, dtype=np.float64)
+    if pin.shape != (num_robots,):
+        raise ValueError(f"{field}: pinning weights must have shape ({num_robots},), got {pin.shape}")
+    if not np.all(np.isfinite(edges)) or not np.all(np.isfinite(pin)):
+        raise ValueError(f"{field}: edge and pinning weights must be finite numbers")
+    i, j, w = edges[:, 0], edges[:, 1], edges[:, 2]
+    if np.any(i != np.round(i)) or np.any(j != np.round(j)):
+        raise ValueError(f"{field}.edges: robot indices must be integers")
+    i, j = i.astype(np.int64), j.astype(np.int64)
+    bad = (i < 0) | (i >= num_robots) | (j < 0) | (j >= num_robots)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise ValueError(
+            f"{field}.edges: edge ({i[k]}, {j[k]}) names a robot outside 0..{num_robots - 1}"
+        )
+    if np.any(i == j):
+        k = int(np.argmax(i == j))
+        raise ValueError(f"{field}.edges: self-loop at robot {i[k]} (a_ii must be 0)")
+    if np.any(w < 0):
+        k = int(np.argmax(w < 0))
+        raise ValueError(f"{field}.edges: edge ({i[k]}, {j[k]}) has negative weight {w[k]}")
+    lo, hi = np.minimum(i, j), np.maximum(i, j)
+    keys = lo * num_robots + hi
+    uniq, counts = np.unique(keys, return_counts=True)
+    if np.any(counts > 1):
+        key = int(uniq[np.argmax(counts > 1)])
+        raise ValueError(
+            f"{field}.edges: edge ({key // num_robots}, {key % num_robots}) is listed twice"
+        )
+    if np.any(pin < 0):
+        raise ValueError(f"{field}: pinning weights a_i0 must be >= 0, got {pin.tolist()}")
+    if not np.any(pin > 0):
+        raise ValueError(
+            f"{field}: no robot sees the region (every a_i0 is 0); pin at least one robot"
+        )
+    positive = w > 0
+    components = connected_components(num_robots, lo[positive], hi[positive])
+    if components.max() > 0:
+        lonely = np.flatnonzero(components != components[0])[:10].tolist()
+        raise ValueError(
+            f"{field}: the graph is disconnected ({components.max() + 1} components); "
+            f"robots {lonely} cannot reach robot 0"
+        )
+    # Directed edge list sorted by receiver, so segment sums can use sorted indices.
+    receivers = np.concatenate([lo, hi])
+    senders = np.concatenate([hi, lo])
+    weights = np.concatenate([w, w])
+    order = np.lexsort((senders, receivers))
+    float_dtype = dtype or jnp.result_type(float)
+    return Graph(
+        senders=jnp.asarray(senders[order], dtype=jnp.int32),
+        receivers=jnp.asarray(receivers[order], dtype=jnp.int32),
+        weights=jnp.asarray(weights[order], dtype=float_dtype),
+        pin=jnp.asarray(pin, dtype=float_dtype),
+    )
+
+
+def connected_components(num_robots: int, i, j) -> np.ndarray:
+    """Component label of every robot (``O(N + E)``, SciPy's csgraph)."""
+    adjacency = scipy.sparse.coo_matrix(
+        (np.ones(len(i)), (np.asarray(i), np.asarray(j))), shape=(num_robots, num_robots)
+    )
+    _, labels = scipy.sparse.csgraph.connected_components(adjacency, directed=False)
+    return labels
+
+
+def laplacian_plus_pinning(graph: Graph) -> scipy.sparse.csr_matrix:
+    """``L + Λ`` as a sparse matrix (host side)."""
+    n = graph.num_robots
+    rows = np.asarray(graph.receivers)
+    cols = np.asarray(graph.senders)
+    w = np.asarray(graph.weights, dtype=np.float64)
+    adjacency = scipy.sparse.coo_matrix((w, (rows, cols)), shape=(n, n)).tocsr()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    return (scipy.sparse.diags(degree + np.asarray(graph.pin, np.float64)) - adjacency).tocsr()
+
+
+def lambda_min(graph: Graph) -> float:
+    """Smallest eigenvalue of ``L + Λ`` (positive for a connected graph with a pinned robot)."""
+    matrix = laplacian_plus_pinning(graph)
+    if graph.num_robots <= 2000:
+        return float(np.linalg.eigvalsh(matrix.toarray())[0])
+    value = scipy.sparse.linalg.eigsh(matrix, k=1, sigma=0.0, which="LM", return_eigenvectors=False)
+    return float(value[0])

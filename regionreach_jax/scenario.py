@@ -1,0 +1,414 @@
+"""Scenario files (TOML or JSON) and presets, validated into ``(Config, Params)``.
+
+A scenario is everything one simulation needs; the format is documented in the README
+("Scenario files"). Every key is read and validated: an unknown key, a wrong shape or an
+impossible value raises ``ValueError`` naming the key. Optional keys default to the paper's
+Section 3 example, so the ``paper`` preset is the empty scenario.
+
+:class:`Scenario` holds the *resolved* scenario: a plain nested dict with every default
+filled in, which is what :meth:`Scenario.to_toml` writes back so a result can be rerun
+exactly.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import json
+import math
+import pathlib
+import tomllib
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+import tomli_w
+
+from . import graph as graph_lib
+from . import regions, robots
+from .controller import RHO_MODES, Config, InitialConditions, Params
+
+PAPER_X0 = [[-1.0, 1.0], [-1.0, -1.0], [1.0, 1.0], [1.0, -1.0], [-2.0, 2.0], [-2.0, -2.0], [2.0, 2.0], [2.0, -2.0]]
+# [C5]: the paper lists four initial velocities for eight robots; the list repeats.
+PAPER_V0 = [[0.0, -2.0], [0.0, 2.0], [0.0, -2.0], [0.0, 2.0]] * 2
+
+GRAPH_KINDS = ("ring", "path", "complete", "star", "edges")
+
+_TOP_KEYS = {"name", "t_final", "dt", "save_every", "robots", "graph", "estimator", "region", "gains", "collision", "options"}
+
+
+class _Table:
+    """Reads one table of a scenario, remembering which keys were used (to reject others)."""
+
+    def __init__(self, data: Any, path: str):
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path or 'scenario'}: expected a table, got {type(data).__name__}")
+        self.data, self.path, self.used = data, path, set()
+
+    def key(self, name: str) -> str:
+        return f"{self.path}.{name}" if self.path else name
+
+    def has(self, name: str) -> bool:
+        return name in self.data
+
+    def raw(self, name, default=None):
+        self.used.add(name)
+        return self.data.get(name, default)
+
+    def number(self, name, default, *, positive=False, nonnegative=False, integer=False):
+        value = self.raw(name, default)
+        return _number(value, self.key(name), positive=positive, nonnegative=nonnegative, integer=integer)
+
+    def string(self, name, default, choices):
+        value = self.raw(name, default)
+        if value not in choices:
+            raise ValueError(f"{self.key(name)}: {value!r} is not one of {list(choices)}")
+        return value
+
+    def array(self, name, default, shapes, *, positive=False, nonnegative=False):
+        """A numeric array whose shape is one of ``shapes`` (tuples; ``None`` entries are free)."""
+        value = self.raw(name, default)
+        key = self.key(name)
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{key}: expected an array of numbers, got {value!r}") from None
+        if not any(_shape_matches(arr.shape, s) for s in shapes):
+            want = " or ".join(str(tuple("any" if d is None else d for d in s)) for s in shapes)
+            raise ValueError(f"{key}: expected shape {want}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{key}: every entry must be a finite number, got {value!r}")
+        if positive and np.any(arr <= 0):
+            raise ValueError(f"{key}: every entry must be > 0, got {value!r}")
+        if nonnegative and np.any(arr < 0):
+            raise ValueError(f"{key}: every entry must be >= 0, got {value!r}")
+        return arr.tolist()
+
+    def table(self, name) -> "_Table":
+        self.used.add(name)
+        return _Table(self.data.get(name), self.key(name))
+
+    def finish(self):
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ValueError(f"{self.key(unknown[0])}: unknown key (known here: {sorted(self.used)})")
+
+
+def _shape_matches(shape, pattern) -> bool:
+    return len(shape) == len(pattern) and all(p is None or p == s for s, p in zip(shape, pattern))
+
+
+def _number(value, key, *, positive=False, nonnegative=False, integer=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{key}: expected a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ValueError(f"{key}: must be a finite number, got {value!r}")
+    if integer and value != int(value):
+        raise ValueError(f"{key}: expected an integer, got {value!r}")
+    if positive and value <= 0:
+        raise ValueError(f"{key}: must be > 0, got {value!r}")
+    if nonnegative and value < 0:
+        raise ValueError(f"{key}: must be >= 0, got {value!r}")
+    return int(value) if integer else float(value)
+
+
+def _resolve_constraint(table: _Table) -> dict:
+    shape = table.string("shape", "circle", regions.SHAPES)
+    out = {"shape": shape}
+    if shape == "circle":
+        out["radius"] = table.number("radius", 1.0, positive=True)
+        if table.has("axes"):
+            raise ValueError(f"{table.key('axes')}: a circle takes radius, not axes")
+    else:
+        if not table.has("axes"):
+            raise ValueError(f"{table.key('axes')}: an ellipse needs axes = [A, B]")
+        if table.has("radius"):
+            raise ValueError(f"{table.key('radius')}: an ellipse takes axes, not radius")
+        out["axes"] = table.array("axes", None, [(2,)], positive=True)
+    out["offset"] = table.array("offset", [0.0, 0.0], [(2,)])
+    table.finish()
+    return out
+
+
+def resolve(data: dict) -> dict:
+    """Validate a scenario dict and return it with every default filled in.
+
+    Raises:
+      ValueError: naming the offending key.
+    """
+    top = _Table(copy.deepcopy(data), "")
+    out: dict[str, Any] = {}
+    name = top.raw("name", "paper")
+    if not isinstance(name, str):
+        raise ValueError(f"name: expected a string, got {name!r}")
+    out["name"] = name
+    out["t_final"] = top.number("t_final", 30.0, positive=True)
+    out["dt"] = top.number("dt", 0.001, positive=True)
+    out["save_every"] = top.number("save_every", 10, positive=True, integer=True)
+    steps = out["t_final"] / out["dt"]
+    if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+        raise ValueError(f"t_final: {out['t_final']} is not a whole number of steps dt = {out['dt']}")
+
+    rob = top.table("robots")
+    model = robots.get_model(rob.string("model", "two_link", tuple(robots.MODELS)))
+    x0 = rob.array("x0", PAPER_X0, [(None, 2)])
+    n = len(x0)
+    if n < 1:
+        raise ValueError("robots.x0: at least one robot is needed")
+    P = model.num_params
+    out["robots"] = {
+        "model": model.name,
+        "theta": rob.array("theta", list(model.default_theta), [(P,), (n, P)], positive=True),
+        "theta_hat0": rob.array("theta_hat0", [0.0] * P, [(P,), (n, P)]),  # [C4]
+        "x0": x0,
+        "v0": rob.array("v0", PAPER_V0 if n == len(PAPER_V0) else None, [(n, 2)]),
+    }
+    rob.finish()
+
+    gr = top.table("graph")
+    kind = gr.string("kind", "ring", GRAPH_KINDS)
+    g: dict[str, Any] = {"kind": kind}
+    if kind == "edges":
+        if not gr.has("edges"):
+            raise ValueError("graph.edges: kind = 'edges' needs edges = [[i, j, a_ij], ...]")
+        g["edges"] = gr.array("edges", None, [(None, 3)], nonnegative=True)
+        if gr.has("weight"):
+            raise ValueError("graph.weight: kind = 'edges' takes its weights from graph.edges")
+    else:
+        g["weight"] = gr.number("weight", 1.0, positive=True)
+        if gr.has("edges"):
+            raise ValueError(f"graph.edges: only used with kind = 'edges', not {kind!r}")
+    pinned = gr.raw("pinned", [0])
+    if not isinstance(pinned, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in pinned):
+        raise ValueError(f"graph.pinned: expected a list of robot indices, got {pinned!r}")
+    if not pinned:
+        raise ValueError("graph.pinned: no robot sees the region; pin at least one robot")
+    if any(k < 0 or k >= n for k in pinned) or len(set(pinned)) != len(pinned):
+        raise ValueError(f"graph.pinned: indices must be distinct robots in 0..{n - 1}, got {pinned}")
+    g["pinned"] = pinned
+    pin_weight = gr.raw("pin_weight", 1.0)
+    if isinstance(pin_weight, list):
+        g["pin_weight"] = gr.array("pin_weight", None, [(len(pinned),)], positive=True)
+    else:
+        g["pin_weight"] = gr.number("pin_weight", 1.0, positive=True)
+    gr.finish()
+    out["graph"] = g
+
+    est = top.table("estimator")
+    out["estimator"] = {
+        "z0": est.array("z0", [0.0, 0.0], [(2,), (n, 2)]),
+        "w0": est.array("w0", [0.0, 0.0], [(2,), (n, 2)]),
+    }
+    est.finish()
+
+    reg = top.table("region")
+    if reg.has("constraints"):
+        for k in ("shape", "radius", "axes", "offset"):
+            if reg.has(k):
+                raise ValueError(f"region.{k}: give either region.constraints or a single shape, not both")
+        items = reg.raw("constraints")
+        if not isinstance(items, list) or not items:
+            raise ValueError("region.constraints: expected a non-empty list of tables")
+        constraints = [_resolve_constraint(_Table(c, f"region.constraints[{k}]")) for k, c in enumerate(items)]
+        region: dict[str, Any] = {"constraints": constraints}
+    else:
+        single = _Table({k: reg.raw(k) for k in ("shape", "radius", "axes", "offset") if reg.has(k)}, "region")
+        region = _resolve_constraint(single)
+        constraints = [region]
+    ref = reg.table("reference")
+    region["reference"] = {
+        "kind": ref.string("kind", "sine", regions.REFERENCES),
+        "speed": ref.number("speed", 1.0),
+        "amplitude": ref.number("amplitude", 1.0),
+        "omega": ref.number("omega", 1.0),
+        "offset": ref.array("offset", [0.0, 0.0], [(2,)]),
+    }
+    ref.finish()
+    reg.finish()
+    out["region"] = region
+
+    gains = top.table("gains")
+    num_constraints = len(constraints)
+    out["gains"] = {
+        "K": gains.array("K", [3.0, 3.0], [(2,)], positive=True),
+        "Gamma": gains.array("Gamma", [1.0] * P, [(P,)], positive=True),  # [C3]
+        "gamma": gains.number("gamma", 15.0, positive=True),
+        "eta": gains.number("eta", 10.0, nonnegative=True),
+        "l": gains.array("l", [0.1] if num_constraints == 1 else None, [(num_constraints,)], positive=True),
+        "alpha0": gains.number("alpha0", 1.0, positive=True),
+        "beta0": gains.number("beta0", 1.0, positive=True),
+    }
+    gains.finish()
+
+    col = top.table("collision")
+    r = col.number("r", 0.1, positive=True)
+    R = col.number("R", 0.5, positive=True)
+    if r >= R:
+        raise ValueError(f"collision.r: the avoidance radius r = {r} must be below the sensing radius R = {R}")
+    col.finish()
+    out["collision"] = {"r": r, "R": R}
+
+    opt = top.table("options")
+    out["options"] = {
+        "rho_mode": opt.string("rho_mode", "neighbors", RHO_MODES),
+        "divergence_threshold": opt.number("divergence_threshold", 1e8, positive=True),
+    }
+    opt.finish()
+    top.finish()
+
+    _check_initial_separation(np.asarray(x0), r)
+    _graph_from_resolved(out)  # connectivity and pinning
+    return out
+
+
+def _check_initial_separation(x0: np.ndarray, r: float) -> None:
+    diff = x0[:, None, :] - x0[None, :, :]
+    d = np.sqrt(np.sum(diff**2, axis=-1)) + np.diag(np.full(len(x0), np.inf))
+    i, j = np.unravel_index(np.argmin(d), d.shape)
+    if d[i, j] <= r:
+        raise ValueError(
+            f"robots.x0: robots {min(i, j)} and {max(i, j)} start {d[i, j]:.6g} apart, "
+            f"not farther than the avoidance radius collision.r = {r}"
+        )
+
+
+def _graph_from_resolved(data: dict, dtype=None) -> graph_lib.Graph:
+    g = data["graph"]
+    n = len(data["robots"]["x0"])
+    edges = np.asarray(g["edges"]) if g["kind"] == "edges" else graph_lib.BUILDERS[g["kind"]](n, g["weight"])
+    pin = np.zeros(n)
+    pin[g["pinned"]] = g["pin_weight"]
+    return graph_lib.make_graph(n, edges, pin, dtype=dtype, field="graph")
+
+
+def _per_robot(value, n, dtype):
+    arr = jnp.asarray(value, dtype=dtype)
+    return jnp.broadcast_to(arr, (n,) + arr.shape[-1:]) if arr.ndim == 1 else arr
+
+
+@dataclasses.dataclass(frozen=True)
+class Scenario:
+    """A validated scenario with every default filled in (``data``: plain nested dict)."""
+
+    data: dict
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Scenario":
+        return cls(resolve(data))
+
+    @property
+    def name(self) -> str:
+        return self.data["name"]
+
+    @property
+    def num_robots(self) -> int:
+        return len(self.data["robots"]["x0"])
+
+    def replace(self, **overrides) -> "Scenario":
+        """A copy with dotted keys overridden, e.g. ``replace(**{"gains.eta": 5.0})``."""
+        data = copy.deepcopy(self.data)
+        for key, value in overrides.items():
+            set_dotted(data, key, value)
+        return Scenario.from_dict(data)
+
+    def config(self) -> Config:
+        d = self.data
+        constraints = d["region"].get("constraints", [d["region"]])
+        return Config(
+            num_robots=self.num_robots,
+            robot_model=d["robots"]["model"],
+            shapes=tuple(c["shape"] for c in constraints),
+            reference=d["region"]["reference"]["kind"],
+            rho_mode=d["options"]["rho_mode"],
+            dt=d["dt"],
+            num_steps=int(round(d["t_final"] / d["dt"])),
+            save_every=d["save_every"],
+        )
+
+    def params(self, dtype=None) -> Params:
+        """The numeric side as arrays of ``dtype`` (default: JAX's default float)."""
+        dtype = dtype or jnp.result_type(float)
+        d, n = self.data, self.num_robots
+        constraints = d["region"].get("constraints", [d["region"]])
+        size = [[c["radius"]] * 2 if c["shape"] == "circle" else c["axes"] for c in constraints]
+        ref = d["region"]["reference"]
+        gains = d["gains"]
+        arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+        return Params(
+            theta=_per_robot(d["robots"]["theta"], n, dtype),
+            K=arr(gains["K"]),
+            Gamma=arr(gains["Gamma"]),
+            gamma=arr(gains["gamma"]),
+            eta=arr(gains["eta"]),
+            alpha0=arr(gains["alpha0"]),
+            beta0=arr(gains["beta0"]),
+            r=arr(d["collision"]["r"]),
+            R=arr(d["collision"]["R"]),
+            region=regions.RegionParams(
+                size=arr(size), offset=arr([c["offset"] for c in constraints]), l=arr(gains["l"])
+            ),
+            reference=regions.ReferenceParams(
+                speed=arr(ref["speed"]), amplitude=arr(ref["amplitude"]), omega=arr(ref["omega"]),
+                offset=arr(ref["offset"]),
+            ),
+            graph=_graph_from_resolved(d, dtype),
+            init=InitialConditions(
+                x0=arr(d["robots"]["x0"]),
+                v0=arr(d["robots"]["v0"]),
+                theta_hat0=_per_robot(d["robots"]["theta_hat0"], n, dtype),
+                z0=_per_robot(d["estimator"]["z0"], n, dtype),
+                w0=_per_robot(d["estimator"]["w0"], n, dtype),
+            ),
+            divergence_threshold=arr(d["options"]["divergence_threshold"]),
+        )
+
+    def to_toml(self) -> str:
+        return tomli_w.dumps(self.data)
+
+    def save(self, path) -> None:
+        pathlib.Path(path).write_text(self.to_toml())
+
+
+def set_dotted(data: dict, key: str, value) -> None:
+    """Set ``data["a"]["b"]`` for ``key = "a.b"``; ``"gains.l[0]"`` sets one entry of a list."""
+    *parents, last = key.split(".")
+    node = data
+    for part in parents:
+        if not isinstance(node.get(part), dict):
+            raise ValueError(f"{key}: {part!r} is not a table of the scenario")
+        node = node[part]
+    index = None
+    if last.endswith("]") and "[" in last:
+        last, idx = last[:-1].split("[")
+        index = int(idx)
+    if last not in node:
+        raise ValueError(f"{key}: unknown scenario key (known here: {sorted(node)})")
+    if index is None:
+        node[last] = value
+    else:
+        if not isinstance(node[last], list) or not -len(node[last]) <= index < len(node[last]):
+            raise ValueError(f"{key}: index {index} is out of range for {node[last]!r}")
+        node[last][index] = value
+
+
+def load_scenario(path) -> Scenario:
+    """Read a scenario from a ``.toml`` or ``.json`` file."""
+    path = pathlib.Path(path)
+    text = path.read_text()
+    try:
+        data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{path}: not a valid {path.suffix.lstrip('.').upper() or 'TOML'} file: {err}") from None
+    return Scenario.from_dict(data)
+
+
+PRESETS = {"paper": dict}
+
+
+def preset(name: str) -> Scenario:
+    """A built-in scenario; ``paper`` is the paper's Section 3 example."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
+    return Scenario.from_dict(PRESETS[name]())

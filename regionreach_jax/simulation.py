@@ -1,0 +1,245 @@
+"""One simulation from a scenario: ``simulate(scenario) -> Result`` (host edge).
+
+The rollout runs as equal jitted segments of blocks (one compile per configuration), so a
+long run can show progress and stops as soon as an event freezes the state. Results hold
+the metrics, the trajectory up to the last good state, the paper's Fig. 1 claims with their
+measured numbers, and the theorem's sufficient condition on ``η``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import graph as graph_lib
+from . import integrate, metrics, regions
+from .controller import STATE_FIELDS, Config, Params
+from .scenario import Scenario
+
+VELOCITY_TOLERANCE = 0.1  # |v_i - ẋ_0| at the end counted as "matched" (Fig. 1 claim 4)
+_TARGET_SEGMENTS = 50
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One of the paper's Fig. 1 claims with its measured number."""
+
+    text: str
+    value: float
+    threshold: float
+    held: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class Result:
+    """Outcome of :func:`simulate`.
+
+    Attributes:
+      scenario: the scenario as run (defaults filled in).
+      config: static configuration.
+      metrics: JSON-ready dict (see :mod:`regionreach_jax.metrics`).
+      trajectory: dict of NumPy arrays ``t [T]``, ``x, v, z, w [T, N, 2]``,
+        ``theta_hat [T, N, P]``, ``alpha, beta, I [T, N]``, up to the last good state.
+    """
+
+    scenario: Scenario
+    config: Config
+    metrics: dict
+    trajectory: dict
+
+    @property
+    def event(self) -> str | None:
+        """A sentence describing the run's event, or ``None`` if it completed cleanly."""
+        return describe_event(self.metrics, self.trajectory)
+
+    def claims(self, velocity_tolerance: float = VELOCITY_TOLERANCE) -> list[Claim]:
+        return fig1_claims(self.scenario, self.metrics, velocity_tolerance)
+
+    def theorem_condition(self) -> dict:
+        return theorem_condition(self.scenario)
+
+    def raise_if_failed(self) -> "Result":
+        """Raise ``RuntimeError`` describing the event if the run did not complete."""
+        if not self.metrics["completed"]:
+            raise RuntimeError(self.event or "the run did not reach t_final")
+        return self
+
+    def save(self, out_dir) -> pathlib.Path:
+        """Write ``metrics.json``, ``trajectory.npz`` and ``scenario.toml`` into ``out_dir``."""
+        out = pathlib.Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(self.metrics, indent=2) + "\n")
+        np.savez_compressed(out / "trajectory.npz", **self.trajectory)
+        self.scenario.save(out / "scenario.toml")
+        return out
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _init_carry(params: Params, *, cfg: Config):
+    return integrate.init_carry(cfg, params)
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _summarize(params: Params, carry, *, cfg: Config):
+    return metrics.summarize(cfg, params, carry)
+
+
+def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Result:
+    """Run one scenario to ``t_final`` (or to its first event).
+
+    Args:
+      scenario: a :class:`~regionreach_jax.scenario.Scenario` (``preset("paper")``,
+        ``load_scenario(path)``, ...).
+      dtype: float dtype of the state; default JAX's default float (float64 when
+        ``jax_enable_x64`` is on, as the CLI sets it).
+      progress: show a progress bar.
+
+    Returns:
+      A :class:`Result`. Events (barrier crossed, divergence) do not raise: they are in
+      ``result.metrics`` and ``result.event``; call ``result.raise_if_failed()`` to raise.
+    """
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
+    cfg = scenario.config()
+    params = scenario.params(dtype)
+    total_blocks = integrate.num_blocks(cfg)
+    segments = min(_TARGET_SEGMENTS, total_blocks)
+    blocks = -(-total_blocks // segments)
+    carry = _init_carry(params, cfg=cfg)
+    rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry, cfg.dt))]
+    bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
+    done_time = 0.0
+    for _ in range(-(-total_blocks // blocks)):
+        carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks)
+        rows.append(jax.tree.map(np.asarray, seg_rows))
+        status = int(carry.monitors.status)
+        now = float(carry.monitors.steps_done) * cfg.dt
+        if bar is not None:
+            bar.update(now - done_time)
+            bar.set_postfix_str(integrate.STATUS_NAMES[status] if status else "running")
+        done_time = now
+        if status != integrate.RUNNING or int(carry.monitors.steps_done) >= cfg.num_steps:
+            break
+    if bar is not None:
+        bar.close()
+    trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
+    keep = np.concatenate([[True], np.diff(trajectory["t"]) > 0])
+    trajectory = {k: v[keep] for k, v in trajectory.items()}
+    result_metrics = metrics.to_python(_summarize(params, carry, cfg=cfg))
+    return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory)
+
+
+def _progress_bar(enabled: bool, total: float, name: str):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=f"simulate {name}", unit="s sim", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}{postfix}]")
+
+
+def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | None:
+    """A sentence naming the event, its time, the robots and (divergence) what ran away."""
+    if run_metrics["completed"]:
+        return None
+    if run_metrics["event_time"] is None:
+        return "the run stopped before t_final without an event"
+    robots = run_metrics["event_robots"]
+    when = f"t = {run_metrics['event_time']:.4f} s"
+    if run_metrics["barrier_crossed"]:
+        return (
+            f"collision barrier crossed at {when}: robots {robots} came within r "
+            f"(min distance {run_metrics['min_distance']:.4g})"
+        )
+    values = run_metrics.get("event_values") or {}
+    ran_away = ", ".join(f"{k} {_fmt(values[k])}" for k in run_metrics["event_fields"])
+    text = (
+        f"diverged at {when}: in that step robots {robots} left the finite/threshold range "
+        f"(largest |entry|: {ran_away})"
+    )
+    if trajectory is not None and len(trajectory["t"]):
+        last = {k: np.asarray(v[-1]) for k, v in trajectory.items()}
+        text += (
+            f"; at the last good state (t = {float(last['t']):.4f} s) max alpha = {np.max(last['alpha']):.3g}, "
+            f"max beta = {np.max(last['beta']):.3g}, max I = {np.max(last['I']):.3g}, "
+            f"max |w| = {np.max(np.abs(last['w'])):.3g}, max |v| = {np.max(np.abs(last['v'])):.3g}"
+        )
+    return text
+
+
+def _fmt(value) -> str:
+    return value if isinstance(value, str) else f"{value:.3g}"
+
+
+def fig1_claims(scenario: Scenario, run_metrics: dict, velocity_tolerance=VELOCITY_TOLERANCE) -> list[Claim]:
+    """The paper's four Fig. 1 claims, measured (on the last good state for a stopped run)."""
+    r, R = scenario.data["collision"]["r"], scenario.data["collision"]["R"]
+    m = run_metrics
+    return [
+        Claim("min pairwise distance over the run > r", m["min_distance"], r, m["min_distance"] > r),
+        Claim(
+            "all robots inside the region at the end", m["fraction_inside_final"], 1.0,
+            m["fraction_inside_final"] >= 1.0,
+        ),
+        Claim("final pairwise distances > R", m["final_min_distance"], R, m["final_min_distance"] > R),
+        Claim(
+            "velocities match the region's (max |v_i - dx_0/dt|)", m["final_max_velocity_error"],
+            velocity_tolerance, m["final_max_velocity_error"] <= velocity_tolerance,
+        ),
+    ]
+
+
+def theorem_condition(scenario: Scenario) -> dict:
+    """The theorem's sufficient condition ``η >= δ0 / λ_min(L + Λ)`` with both sides.
+
+    ``δ0`` must exceed ``√N sup_t |ẍ_0(t)|`` [C9]; we report that bound (the infimum of
+    admissible ``δ0``), so ``required_eta`` is the smallest ``η`` the theorem could accept.
+    """
+    params = scenario.params(jnp.float32)
+    accel = regions.reference_acceleration_bound(
+        scenario.data["region"]["reference"]["kind"], jax.tree.map(np.asarray, params.reference)
+    )
+    lam = graph_lib.lambda_min(params.graph)
+    delta0 = math.sqrt(scenario.num_robots) * accel
+    eta = scenario.data["gains"]["eta"]
+    required = delta0 / lam
+    return {
+        "eta": eta, "delta0": delta0, "lambda_min": lam, "required_eta": required,
+        "holds": eta >= required,
+    }
+
+
+def summary_lines(result: Result) -> list[str]:
+    """The CLI's printed summary."""
+    m = result.metrics
+    lines = [f"scenario {result.scenario.name!r}: N = {result.config.num_robots}, "
+             f"t_final = {result.config.num_steps * result.config.dt:g} s, dt = {result.config.dt:g}"]
+    if m["completed"]:
+        lines.append(f"completed t = {m['final_time']:.4g} s without events")
+    else:
+        lines.append("EVENT: " + (result.event or "stopped"))
+    until = "" if m["completed"] else f" (measured on the last good state, t = {m['final_time']:.4f} s)"
+    lines.append("Fig. 1 claims" + until + ":")
+    for c in result.claims():
+        lines.append(f"  [{'held' if c.held else 'NOT held'}] {c.text}: {c.value:.4g} (threshold {c.threshold:g})")
+    th = result.theorem_condition()
+    lines.append(
+        f"theorem condition eta >= delta0 / lambda_min(L + Lambda): eta = {th['eta']:g}, "
+        f"delta0 = sqrt(N) sup|x0''| = {th['delta0']:.4g}, lambda_min = {th['lambda_min']:.4g}, "
+        f"delta0 / lambda_min = {th['required_eta']:.4g} -> {'satisfied' if th['holds'] else 'NOT satisfied'}"
+    )
+    lines.append(
+        f"extremes: min rho = {m['min_rho']:.3g}, max alpha = {m['max_alpha']:.3g}, "
+        f"max beta = {m['max_beta']:.3g}, max |tau| = {m['max_abs_tau']:.3g}"
+    )
+    return lines
+
+
+__all__ = ["Result", "Claim", "simulate", "fig1_claims", "theorem_condition", "summary_lines", "STATE_FIELDS"]
