@@ -140,10 +140,15 @@ class Aux(NamedTuple):
 
     Attributes:
       tau: ``[N, 2]`` control inputs.   rho: ``[N]`` adaptive weights ``ρ_i``.
+      v_r, a_r: ``[N, 2]`` reference velocity and acceleration (eqs. 10-11).
+      d_omega: ``[N, 2]`` collision terms ``Δω_i``.
     """
 
     tau: jax.Array
     rho: jax.Array
+    v_r: jax.Array
+    a_r: jax.Array
+    d_omega: jax.Array
 
 
 def initial_state(params: Params) -> State:
@@ -242,6 +247,6 @@ def closed_loop(cfg: Config):
             beta=beta_dot,
             I=I_dot,
         )
-        return rate, Aux(tau=tau, rho=rho)
+        return rate, Aux(tau=tau, rho=rho, v_r=v_r, a_r=a_r, d_omega=d_omega)
 
     return vector_field

@@ -20,7 +20,7 @@ import numpy as np
 
 from . import graph as graph_lib
 from . import integrate, metrics, regions
-from .controller import STATE_FIELDS, Config, Params
+from .controller import STATE_FIELDS, Config, Params, State, closed_loop
 from .scenario import Scenario
 
 VELOCITY_TOLERANCE = 0.1  # |v_i - ẋ_0| at the end counted as "matched" (Fig. 1 claim 4)
@@ -243,3 +243,19 @@ def summary_lines(result: Result) -> list[str]:
 
 
 __all__ = ["Result", "Claim", "simulate", "fig1_claims", "theorem_condition", "summary_lines", "STATE_FIELDS"]
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _controls_along(params: Params, t, states, *, cfg: Config):
+    field = closed_loop(cfg)
+    return jax.vmap(lambda ti, si: field(ti, si, params)[1])(t, states)
+
+
+def control_inputs(result: Result) -> np.ndarray:
+    """``τ`` at every saved row of a result, ``[T, N, 2]`` (recomputed from the saved states)."""
+    traj = result.trajectory
+    dtype = traj["x"].dtype
+    params = result.scenario.params(dtype)
+    states = State(**{k: jnp.asarray(traj[k]) for k in STATE_FIELDS})
+    aux = _controls_along(params, jnp.asarray(traj["t"]), states, cfg=result.config)
+    return np.asarray(aux.tau)

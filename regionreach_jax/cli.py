@@ -1,0 +1,81 @@
+"""Command line: ``regionreach simulate [FILE | --preset NAME] --out DIR``.
+
+Mirrors the Python API: ``simulate`` is :func:`regionreach_jax.simulate` on
+:func:`load_scenario` / :func:`preset`, followed by :meth:`Result.save` and the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import sys
+
+
+def _enable_dtype(f32: bool):
+    import jax
+
+    if not f32:  # the model is stiff: float64 by default
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    return jnp.float32 if f32 else jnp.float64
+
+
+def _load(args):
+    from .scenario import load_scenario, preset
+
+    if args.file and args.preset:
+        raise ValueError("give a scenario FILE or --preset, not both")
+    scenario = load_scenario(args.file) if args.file else preset(args.preset or "paper")
+    overrides = {}
+    if args.t_final is not None:
+        overrides["t_final"] = args.t_final
+    if args.dt is not None:
+        overrides["dt"] = args.dt
+    return scenario.replace(**overrides) if overrides else scenario
+
+
+def cmd_simulate(args) -> int:
+    dtype = _enable_dtype(args.f32)
+    from . import plotting
+    from .simulation import control_inputs, simulate, summary_lines
+
+    scenario = _load(args)
+    result = simulate(scenario, dtype=dtype, progress=not args.quiet)
+    out = result.save(args.out)
+    plotting.fig1(result, out / "figure.png")
+    plotting.diagnostics(result, control_inputs(result), out / "diagnostics.png")
+    summary = summary_lines(result)
+    (out / "summary.txt").write_text("\n".join(summary) + "\n")
+    print("\n".join(summary))
+    print(f"wrote {out}/: metrics.json, trajectory.npz, scenario.toml, figure.png, diagnostics.png, summary.txt")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="regionreach", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sim = sub.add_parser("simulate", help="run one scenario and write metrics, trajectory and figures")
+    sim.add_argument("file", nargs="?", help="scenario file (.toml or .json)")
+    sim.add_argument("--preset", help="built-in scenario, e.g. 'paper'")
+    sim.add_argument("--out", required=True, help="output folder")
+    sim.add_argument("--t-final", type=float, help="override t_final [s]")
+    sim.add_argument("--dt", type=float, help="override the RK4 step")
+    sim.add_argument("--f32", action="store_true", help="float32 (default float64)")
+    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    sim.set_defaults(func=cmd_simulate)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"regionreach: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

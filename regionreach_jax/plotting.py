@@ -1,0 +1,145 @@
+"""Figures (host side only): the paper's Fig. 1 layout and the escape diagnostics."""
+
+from __future__ import annotations
+
+import itertools
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+_MAX_PAIRS = 64  # beyond this, distances are drawn as the min / percentiles over pairs
+_MAX_PATHS = 40  # beyond this, a sample of paths over a density of final positions
+
+
+def _region_outline(constraint, center, num=200):
+    phi = np.linspace(0, 2 * np.pi, num)
+    if constraint["shape"] == "circle":
+        a = b = constraint["radius"]
+    else:
+        a, b = constraint["axes"]
+    c = np.asarray(center) + np.asarray(constraint["offset"])
+    return c[0] + a * np.cos(phi), c[1] + b * np.sin(phi)
+
+
+def _reference(scenario_data, t):
+    ref = scenario_data["region"]["reference"]
+    off = np.asarray(ref["offset"], float)
+    t = np.asarray(t, float)
+    if ref["kind"] == "static":
+        return np.broadcast_to(off, t.shape + (2,)), np.zeros(t.shape + (2,))
+    pos = np.stack([ref["speed"] * t, ref["amplitude"] * np.sin(ref["omega"] * t)], -1) + off
+    vel = np.stack([np.full_like(t, ref["speed"]), ref["amplitude"] * ref["omega"] * np.cos(ref["omega"] * t)], -1)
+    return pos, vel
+
+
+def _mark_event(ax, result):
+    m = result.metrics
+    if m["event_time"] is not None:
+        ax.axvline(m["event_time"], color="crimson", ls=":", lw=1.2)
+
+
+def fig1(result, path=None, title=None):
+    """(a) paths with the region at several times, (b) pairwise distances (log) with r and R,
+    (c) x and (d) y velocities with the region's velocity. A stopped run ends at its event."""
+    data = result.scenario.data
+    traj = result.trajectory
+    t, x, v = traj["t"], traj["x"], traj["v"]
+    n = x.shape[1]
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    constraints = data["region"].get("constraints", [data["region"]])
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    ax = axes[0, 0]
+    colors = plt.cm.tab10(np.arange(n) % 10)
+    paths = range(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    if n > _MAX_PATHS:
+        ax.hexbin(x[-1, :, 0], x[-1, :, 1], gridsize=60, cmap="Greys", mincnt=1)
+    for i in paths:
+        ax.plot(x[:, i, 0], x[:, i, 1], color=colors[i], lw=1, label=f"robot {i}" if n <= 10 else None)
+        ax.plot(x[0, i, 0], x[0, i, 1], "o", color=colors[i], ms=4)
+        ax.plot(x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6)
+    centers, _ = _reference(data, np.linspace(t[0], t[-1], 5))
+    for k, c in enumerate(centers):
+        for con in constraints:
+            ax.plot(*_region_outline(con, c), color="0.4", lw=1, ls="--" if k < len(centers) - 1 else "-")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("(a) robot paths and the region at 5 times")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    if n <= 10:
+        ax.legend(fontsize=7, loc="best")
+
+    ax = axes[0, 1]
+    pairs = list(itertools.combinations(range(n), 2))
+    d = np.stack([np.linalg.norm(x[:, i] - x[:, j], axis=-1) for i, j in pairs], -1) if pairs else np.zeros((len(t), 0))
+    if len(pairs) <= _MAX_PAIRS:
+        ax.semilogy(t, d, lw=0.8)
+    elif len(pairs):
+        ax.semilogy(t, d.min(-1), color="k", lw=1.2, label="min over pairs")
+        ax.fill_between(t, np.percentile(d, 1, -1), np.percentile(d, 50, -1), alpha=0.3, label="1-50th percentile")
+        ax.legend(fontsize=8)
+    ax.axhline(r, color="crimson", lw=1.2, label="r")
+    ax.axhline(R, color="tab:orange", lw=1.2, ls="--", label="R")
+    ax.text(t[0], r * 1.05, " r", color="crimson")
+    ax.text(t[0], R * 1.05, " R", color="tab:orange")
+    ax.set_title("(b) pairwise distances")
+    ax.set_xlabel("t [s]")
+    _mark_event(ax, result)
+
+    _, vel = _reference(data, t)
+    for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
+        for i in paths:
+            ax.plot(t, v[:, i, dim], color=colors[i], lw=0.8)
+        ax.plot(t, vel[:, dim], color="k", lw=2, ls="--", label="region velocity")
+        ax.set_title(label)
+        ax.set_xlabel("t [s]")
+        ax.legend(fontsize=8)
+        _mark_event(ax, result)
+        lim = max(5.0, 2 * np.max(np.abs(vel[:, dim])))
+        if np.max(np.abs(v[:, :, dim])) > lim:  # a runaway: keep the readable range, say so
+            ax.set_ylim(-lim, lim)
+            ax.text(0.02, 0.95, f"clipped (max |v| = {np.max(np.abs(v[:, :, dim])):.3g})",
+                    transform=ax.transAxes, fontsize=8, va="top")
+    event = result.event
+    heading = title or f"{result.scenario.name}: " + (
+        "completed" if event is None else f"{result.metrics['status']} at t = {result.metrics['event_time']:.3f} s"
+    )
+    fig.suptitle(heading)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def diagnostics(result, tau, path=None):
+    """ρ_i, α_i, β_i and |τ_i| against time (where a user looks when a run escapes)."""
+    traj = result.trajectory
+    t = traj["t"]
+    eta = result.scenario.data["gains"]["eta"]
+    n = traj["x"].shape[1]
+    show = range(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    series = [
+        ("rho_i = exp(-eta I_i)", np.exp(-eta * traj["I"])),
+        ("alpha_i", traj["alpha"]),
+        ("beta_i", traj["beta"]),
+        ("|tau_i|", np.linalg.norm(tau, axis=-1)),
+    ]
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
+    for ax, (label, values) in zip(axes.flat, series):
+        for i in show:
+            ax.plot(t, values[:, i], lw=0.8)
+        positive = values[np.isfinite(values)]
+        if positive.size and positive.min() > 0 and positive.max() / max(positive.min(), 1e-300) > 100:
+            ax.set_yscale("log")
+        ax.set_title(label)
+        ax.set_xlabel("t [s]")
+        _mark_event(ax, result)
+    fig.suptitle(f"{result.scenario.name}: diagnostics" + (f" ({result.event.split(':')[0]})" if result.event else ""))
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
