@@ -126,7 +126,10 @@ class NumpyClosedLoop:
         dxi, H = self.potential_grad_hess(x, z)
         dxi_rate = np.einsum("nij,nj->ni", H, v - w)
         nonzero = np.any(dom != 0, axis=1)
-        w_dot = -self.gamma * u - np.where(nonzero, np.exp(self.eta * np.where(nonzero, I, 0.0)), 0.0)[:, None] * dom
+        w_dot = (
+            -self.gamma * u
+            - np.where(nonzero, np.exp(self.eta * np.where(nonzero, I, 0.0)), 0.0)[:, None] * dom
+        )
         al_dot = -al * np.sum(e * (dom + dxi + v - w), axis=1)
         be_dot = -be * np.sum((dom + e) * dxi, axis=1)
         v_r = w - al[:, None] * e - be[:, None] * dxi
@@ -137,17 +140,29 @@ class NumpyClosedLoop:
         th_dot = -self.Gamma * np.einsum("nij,ni->nj", Y, s)
         M, C = self.mass_coriolis(self.theta, x, v)
         v_dot = np.linalg.solve(M, (tau - np.einsum("nij,nj->ni", C, v))[..., None])[..., 0]
-        return {"x": v, "v": v_dot, "theta_hat": th_dot, "z": w, "w": w_dot, "alpha": al_dot, "beta": be_dot, "I": I_dot}
+        return {
+            "x": v,
+            "v": v_dot,
+            "theta_hat": th_dot,
+            "z": w,
+            "w": w_dot,
+            "alpha": al_dot,
+            "beta": be_dot,
+            "I": I_dot,
+        }
 
     def initial_state(self, data: dict) -> dict:
         rob, est, gains = data["robots"], data["estimator"], data["gains"]
         n = self.n
         full = lambda v, k: np.broadcast_to(np.asarray(v, float), (n, k)).copy()  # noqa: E731
         return {
-            "x": np.asarray(rob["x0"], float), "v": np.asarray(rob["v0"], float),
+            "x": np.asarray(rob["x0"], float),
+            "v": np.asarray(rob["v0"], float),
             "theta_hat": full(rob["theta_hat0"], len(gains["Gamma"])),
-            "z": full(est["z0"], 2), "w": full(est["w0"], 2),
-            "alpha": np.full(n, gains["alpha0"], float), "beta": np.full(n, gains["beta0"], float),
+            "z": full(est["z0"], 2),
+            "w": full(est["w0"], 2),
+            "alpha": np.full(n, gains["alpha0"], float),
+            "beta": np.full(n, gains["beta0"], float),
             "I": np.zeros(n),
         }
 

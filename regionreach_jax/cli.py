@@ -7,8 +7,6 @@ Mirrors the Python API: ``simulate`` is :func:`regionreach_jax.simulate` on
 from __future__ import annotations
 
 import argparse
-import json
-import pathlib
 import sys
 
 
@@ -49,7 +47,9 @@ def cmd_simulate(args) -> int:
     summary = summary_lines(result)
     (out / "summary.txt").write_text("\n".join(summary) + "\n")
     print("\n".join(summary))
-    print(f"wrote {out}/: metrics.json, trajectory.npz, scenario.toml, figure.png, diagnostics.png, summary.txt")
+    print(
+        f"wrote {out}/: metrics.json, trajectory.npz, scenario.toml, figure.png, diagnostics.png, summary.txt"
+    )
     return 0
 
 

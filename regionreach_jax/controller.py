@@ -192,8 +192,8 @@ def closed_loop(cfg: Config):
         """Eqs. 12, 14, 15 and the true dynamics for one robot."""
         s = v - v_r
         Y = robots.regressor(model, x, v, a_r, v_r)
-        tau = Y @ theta_hat - K * s - corrective
-        theta_hat_dot = -Gamma * (Y.T @ s)
+        tau = robots.matvec(Y, theta_hat) - K * s - corrective
+        theta_hat_dot = -Gamma * robots.matvec(Y.T, s)
         v_dot = robots.acceleration(model, theta, x, v, tau)
         return tau, theta_hat_dot, v_dot
 
@@ -231,11 +231,17 @@ def closed_loop(cfg: Config):
             - beta[:, None] * d_xi_rate
             - beta_dot[:, None] * d_xi
         )
-        tau, theta_hat_dot, v_dot = jax.vmap(
-            robot_control, (0, 0, 0, 0, 0, 0, 0, None, None, 0)
-        )(
-            state.x, state.v, state.theta_hat, params.theta, w_dot, v_r, a_r,
-            params.K, params.Gamma, e + d_xi + d_omega,
+        tau, theta_hat_dot, v_dot = jax.vmap(robot_control, (0, 0, 0, 0, 0, 0, 0, None, None, 0))(
+            state.x,
+            state.v,
+            state.theta_hat,
+            params.theta,
+            w_dot,
+            v_r,
+            a_r,
+            params.K,
+            params.Gamma,
+            e + d_xi + d_omega,
         )
         rate = State(
             x=state.v,

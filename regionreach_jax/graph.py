@@ -138,9 +138,7 @@ def make_graph(num_robots: int, edges, pin, *, dtype=None, field: str = "graph")
     bad = (i < 0) | (i >= num_robots) | (j < 0) | (j >= num_robots)
     if np.any(bad):
         k = int(np.argmax(bad))
-        raise ValueError(
-            f"{field}.edges: edge ({i[k]}, {j[k]}) names a robot outside 0..{num_robots - 1}"
-        )
+        raise ValueError(f"{field}.edges: edge ({i[k]}, {j[k]}) names a robot outside 0..{num_robots - 1}")
     if np.any(i == j):
         k = int(np.argmax(i == j))
         raise ValueError(f"{field}.edges: self-loop at robot {i[k]} (a_ii must be 0)")
@@ -152,15 +150,11 @@ def make_graph(num_robots: int, edges, pin, *, dtype=None, field: str = "graph")
     uniq, counts = np.unique(keys, return_counts=True)
     if np.any(counts > 1):
         key = int(uniq[np.argmax(counts > 1)])
-        raise ValueError(
-            f"{field}.edges: edge ({key // num_robots}, {key % num_robots}) is listed twice"
-        )
+        raise ValueError(f"{field}.edges: edge ({key // num_robots}, {key % num_robots}) is listed twice")
     if np.any(pin < 0):
         raise ValueError(f"{field}: pinning weights a_i0 must be >= 0, got {pin.tolist()}")
     if not np.any(pin > 0):
-        raise ValueError(
-            f"{field}: no robot sees the region (every a_i0 is 0); pin at least one robot"
-        )
+        raise ValueError(f"{field}: no robot sees the region (every a_i0 is 0); pin at least one robot")
     positive = w > 0
     components = connected_components(num_robots, lo[positive], hi[positive])
     if components.max() > 0:

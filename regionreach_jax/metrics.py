@@ -33,9 +33,18 @@ from .controller import STATE_FIELDS, Config, Params
 from .integrate import BARRIER_CROSSED, DIVERGED, RUNNING, STATUS_NAMES, Carry
 
 FLOAT_KEYS = (
-    "min_distance", "final_min_distance", "final_max_violation", "fraction_inside_final",
-    "final_max_velocity_error", "time_all_inside", "min_rho", "max_alpha", "max_beta",
-    "max_abs_tau", "event_time", "final_time",
+    "min_distance",
+    "final_min_distance",
+    "final_max_violation",
+    "fraction_inside_final",
+    "final_max_velocity_error",
+    "time_all_inside",
+    "min_rho",
+    "max_alpha",
+    "max_beta",
+    "max_abs_tau",
+    "event_time",
+    "final_time",
 )
 BOOL_KEYS = ("barrier_crossed", "diverged", "completed")
 
@@ -88,11 +97,13 @@ def to_python(metrics: dict) -> dict:
     out["event_robots"] = np.flatnonzero(np.asarray(metrics["event_robots"])).tolist() if has_event else None
     out["event_fields"] = (
         [name for name, bad in zip(STATE_FIELDS, np.asarray(metrics["event_fields"])) if bad]
-        if status == DIVERGED else None
+        if status == DIVERGED
+        else None
     )
     out["event_values"] = (
         {name: _json_float(v) for name, v in zip(STATE_FIELDS, np.asarray(metrics["event_values"]))}
-        if has_event else None
+        if has_event
+        else None
     )
     return out
 

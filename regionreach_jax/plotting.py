@@ -31,7 +31,9 @@ def _reference(scenario_data, t):
     if ref["kind"] == "static":
         return np.broadcast_to(off, t.shape + (2,)), np.zeros(t.shape + (2,))
     pos = np.stack([ref["speed"] * t, ref["amplitude"] * np.sin(ref["omega"] * t)], -1) + off
-    vel = np.stack([np.full_like(t, ref["speed"]), ref["amplitude"] * ref["omega"] * np.cos(ref["omega"] * t)], -1)
+    vel = np.stack(
+        [np.full_like(t, ref["speed"]), ref["amplitude"] * ref["omega"] * np.cos(ref["omega"] * t)], -1
+    )
     return pos, vel
 
 
@@ -59,7 +61,9 @@ def fig1(result, path=None, title=None):
     for i in paths:
         ax.plot(x[:, i, 0], x[:, i, 1], color=colors[i], lw=1, label=f"robot {i}" if n <= 10 else None)
         ax.plot(x[0, i, 0], x[0, i, 1], "o", color=colors[i], ms=4)
-        ax.plot(x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6)
+        ax.plot(
+            x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6
+        )
     centers, _ = _reference(data, np.linspace(t[0], t[-1], 5))
     for k, c in enumerate(centers):
         for con in constraints:
@@ -73,12 +77,18 @@ def fig1(result, path=None, title=None):
 
     ax = axes[0, 1]
     pairs = list(itertools.combinations(range(n), 2))
-    d = np.stack([np.linalg.norm(x[:, i] - x[:, j], axis=-1) for i, j in pairs], -1) if pairs else np.zeros((len(t), 0))
+    d = (
+        np.stack([np.linalg.norm(x[:, i] - x[:, j], axis=-1) for i, j in pairs], -1)
+        if pairs
+        else np.zeros((len(t), 0))
+    )
     if len(pairs) <= _MAX_PAIRS:
         ax.semilogy(t, d, lw=0.8)
     elif len(pairs):
         ax.semilogy(t, d.min(-1), color="k", lw=1.2, label="min over pairs")
-        ax.fill_between(t, np.percentile(d, 1, -1), np.percentile(d, 50, -1), alpha=0.3, label="1-50th percentile")
+        ax.fill_between(
+            t, np.percentile(d, 1, -1), np.percentile(d, 50, -1), alpha=0.3, label="1-50th percentile"
+        )
         ax.legend(fontsize=8)
     ax.axhline(r, color="crimson", lw=1.2, label="r")
     ax.axhline(R, color="tab:orange", lw=1.2, ls="--", label="R")
@@ -100,11 +110,19 @@ def fig1(result, path=None, title=None):
         lim = max(5.0, 2 * np.max(np.abs(vel[:, dim])))
         if np.max(np.abs(v[:, :, dim])) > lim:  # a runaway: keep the readable range, say so
             ax.set_ylim(-lim, lim)
-            ax.text(0.02, 0.95, f"clipped (max |v| = {np.max(np.abs(v[:, :, dim])):.3g})",
-                    transform=ax.transAxes, fontsize=8, va="top")
+            ax.text(
+                0.02,
+                0.95,
+                f"clipped (max |v| = {np.max(np.abs(v[:, :, dim])):.3g})",
+                transform=ax.transAxes,
+                fontsize=8,
+                va="top",
+            )
     event = result.event
     heading = title or f"{result.scenario.name}: " + (
-        "completed" if event is None else f"{result.metrics['status']} at t = {result.metrics['event_time']:.3f} s"
+        "completed"
+        if event is None
+        else f"{result.metrics['status']} at t = {result.metrics['event_time']:.3f} s"
     )
     fig.suptitle(heading)
     fig.tight_layout()
@@ -137,7 +155,9 @@ def diagnostics(result, tau, path=None):
         ax.set_title(label)
         ax.set_xlabel("t [s]")
         _mark_event(ax, result)
-    fig.suptitle(f"{result.scenario.name}: diagnostics" + (f" ({result.event.split(':')[0]})" if result.event else ""))
+    fig.suptitle(
+        f"{result.scenario.name}: diagnostics" + (f" ({result.event.split(':')[0]})" if result.event else "")
+    )
     fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=110)

@@ -71,10 +71,7 @@ def constraint_value(shape: str, size: jax.Array, delta: jax.Array) -> jax.Array
 def constraint_values(shapes: tuple[str, ...], region: RegionParams, x, z) -> jax.Array:
     """``[K]`` values ``f_k(x - z - c_k)`` for one point ``x`` and reference ``z`` (both ``[2]``)."""
     return jnp.stack(
-        [
-            constraint_value(shape, region.size[k], x - z - region.offset[k])
-            for k, shape in enumerate(shapes)
-        ]
+        [constraint_value(shape, region.size[k], x - z - region.offset[k]) for k, shape in enumerate(shapes)]
     )
 
 

@@ -17,7 +17,8 @@ Models:
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -62,12 +63,22 @@ def _double_integrator_mass(x, theta):
 
 MODELS = {
     "two_link": RobotModel(
-        "two_link", 4, (7.0, 2.0, 2.0, 2.0), _two_link_mass, _two_link_coriolis, _zero_matrix,
+        "two_link",
+        4,
+        (7.0, 2.0, 2.0, 2.0),
+        _two_link_mass,
+        _two_link_coriolis,
+        _zero_matrix,
         _zero_vector,
     ),
     "double_integrator": RobotModel(
-        "double_integrator", 1, (1.0,), _double_integrator_mass,
-        lambda x, v, theta: _zero_matrix(x, theta), _zero_matrix, _zero_vector,
+        "double_integrator",
+        1,
+        (1.0,),
+        _double_integrator_mass,
+        lambda x, v, theta: _zero_matrix(x, theta),
+        _zero_matrix,
+        _zero_vector,
     ),
 }
 
@@ -82,11 +93,16 @@ def get_model(name: str) -> RobotModel:
 def left_side(model: RobotModel, theta, x, v, a, y) -> jax.Array:
     """``M(x) a + C(x, v) y + D(x) y + g(x)`` for one robot, ``[2]``."""
     return (
-        model.mass_matrix(x, theta) @ a
-        + model.coriolis(x, v, theta) @ y
-        + model.damping(x, theta) @ y
+        matvec(model.mass_matrix(x, theta), a)
+        + matvec(model.coriolis(x, v, theta) + model.damping(x, theta), y)
         + model.gravity(x, theta)
     )
+
+
+def matvec(matrix, vector):
+    """``matrix @ vector`` as a multiply-and-sum: on CPU, tiny ``dot`` kernels cost more
+    than the arithmetic, while elementwise work fuses with its neighbours."""
+    return jnp.sum(matrix * vector, axis=-1)
 
 
 def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
@@ -97,7 +113,7 @@ def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
 
 def acceleration(model: RobotModel, theta, x, v, tau) -> jax.Array:
     """``ẍ = M^{-1} (τ - C v - D v - g)`` for one robot, with the TRUE ``θ``."""
-    rhs = tau - (model.coriolis(x, v, theta) + model.damping(x, theta)) @ v - model.gravity(x, theta)
+    rhs = tau - matvec(model.coriolis(x, v, theta) + model.damping(x, theta), v) - model.gravity(x, theta)
     return solve_2x2(model.mass_matrix(x, theta), rhs)
 
 

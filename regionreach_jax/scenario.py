@@ -28,13 +28,34 @@ from . import graph as graph_lib
 from . import regions, robots
 from .controller import RHO_MODES, Config, InitialConditions, Params
 
-PAPER_X0 = [[-1.0, 1.0], [-1.0, -1.0], [1.0, 1.0], [1.0, -1.0], [-2.0, 2.0], [-2.0, -2.0], [2.0, 2.0], [2.0, -2.0]]
+PAPER_X0 = [
+    [-1.0, 1.0],
+    [-1.0, -1.0],
+    [1.0, 1.0],
+    [1.0, -1.0],
+    [-2.0, 2.0],
+    [-2.0, -2.0],
+    [2.0, 2.0],
+    [2.0, -2.0],
+]
 # [C5]: the paper lists four initial velocities for eight robots; the list repeats.
 PAPER_V0 = [[0.0, -2.0], [0.0, 2.0], [0.0, -2.0], [0.0, 2.0]] * 2
 
 GRAPH_KINDS = ("ring", "path", "complete", "star", "edges")
 
-_TOP_KEYS = {"name", "t_final", "dt", "save_every", "robots", "graph", "estimator", "region", "gains", "collision", "options"}
+_TOP_KEYS = {
+    "name",
+    "t_final",
+    "dt",
+    "save_every",
+    "robots",
+    "graph",
+    "estimator",
+    "region",
+    "gains",
+    "collision",
+    "options",
+}
 
 
 class _Table:
@@ -86,7 +107,7 @@ class _Table:
             raise ValueError(f"{key}: every entry must be >= 0, got {value!r}")
         return arr.tolist()
 
-    def table(self, name) -> "_Table":
+    def table(self, name) -> _Table:
         self.used.add(name)
         return _Table(self.data.get(name), self.key(name))
 
@@ -181,7 +202,9 @@ def resolve(data: dict) -> dict:
         if gr.has("edges"):
             raise ValueError(f"graph.edges: only used with kind = 'edges', not {kind!r}")
     pinned = gr.raw("pinned", [0])
-    if not isinstance(pinned, list) or not all(isinstance(k, int) and not isinstance(k, bool) for k in pinned):
+    if not isinstance(pinned, list) or not all(
+        isinstance(k, int) and not isinstance(k, bool) for k in pinned
+    ):
         raise ValueError(f"graph.pinned: expected a list of robot indices, got {pinned!r}")
     if not pinned:
         raise ValueError("graph.pinned: no robot sees the region; pin at least one robot")
@@ -211,10 +234,14 @@ def resolve(data: dict) -> dict:
         items = reg.raw("constraints")
         if not isinstance(items, list) or not items:
             raise ValueError("region.constraints: expected a non-empty list of tables")
-        constraints = [_resolve_constraint(_Table(c, f"region.constraints[{k}]")) for k, c in enumerate(items)]
+        constraints = [
+            _resolve_constraint(_Table(c, f"region.constraints[{k}]")) for k, c in enumerate(items)
+        ]
         region: dict[str, Any] = {"constraints": constraints}
     else:
-        single = _Table({k: reg.raw(k) for k in ("shape", "radius", "axes", "offset") if reg.has(k)}, "region")
+        single = _Table(
+            {k: reg.raw(k) for k in ("shape", "radius", "axes", "offset") if reg.has(k)}, "region"
+        )
         region = _resolve_constraint(single)
         constraints = [region]
     ref = reg.table("reference")
@@ -246,7 +273,9 @@ def resolve(data: dict) -> dict:
     r = col.number("r", 0.1, positive=True)
     R = col.number("R", 0.5, positive=True)
     if r >= R:
-        raise ValueError(f"collision.r: the avoidance radius r = {r} must be below the sensing radius R = {R}")
+        raise ValueError(
+            f"collision.r: the avoidance radius r = {r} must be below the sensing radius R = {R}"
+        )
     col.finish()
     out["collision"] = {"r": r, "R": R}
 
@@ -295,7 +324,7 @@ class Scenario:
     data: dict
 
     @classmethod
-    def from_dict(cls, data: dict) -> "Scenario":
+    def from_dict(cls, data: dict) -> Scenario:
         return cls(resolve(data))
 
     @property
@@ -306,7 +335,7 @@ class Scenario:
     def num_robots(self) -> int:
         return len(self.data["robots"]["x0"])
 
-    def replace(self, **overrides) -> "Scenario":
+    def replace(self, **overrides) -> Scenario:
         """A copy with dotted keys overridden, e.g. ``replace(**{"gains.eta": 5.0})``."""
         data = copy.deepcopy(self.data)
         for key, value in overrides.items():
@@ -350,7 +379,9 @@ class Scenario:
                 size=arr(size), offset=arr([c["offset"] for c in constraints]), l=arr(gains["l"])
             ),
             reference=regions.ReferenceParams(
-                speed=arr(ref["speed"]), amplitude=arr(ref["amplitude"]), omega=arr(ref["omega"]),
+                speed=arr(ref["speed"]),
+                amplitude=arr(ref["amplitude"]),
+                omega=arr(ref["omega"]),
                 offset=arr(ref["offset"]),
             ),
             graph=_graph_from_resolved(d, dtype),
@@ -400,7 +431,9 @@ def load_scenario(path) -> Scenario:
     try:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as err:
-        raise ValueError(f"{path}: not a valid {path.suffix.lstrip('.').upper() or 'TOML'} file: {err}") from None
+        raise ValueError(
+            f"{path}: not a valid {path.suffix.lstrip('.').upper() or 'TOML'} file: {err}"
+        ) from None
     return Scenario.from_dict(data)
 
 

@@ -65,7 +65,7 @@ class Result:
     def theorem_condition(self) -> dict:
         return theorem_condition(self.scenario)
 
-    def raise_if_failed(self) -> "Result":
+    def raise_if_failed(self) -> Result:
         """Raise ``RuntimeError`` describing the event if the run did not complete."""
         if not self.metrics["completed"]:
             raise RuntimeError(self.event or "the run did not reach t_final")
@@ -142,7 +142,12 @@ def _progress_bar(enabled: bool, total: float, name: str):
         return None
     from tqdm.auto import tqdm
 
-    return tqdm(total=total, desc=f"simulate {name}", unit="s sim", bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}{postfix}]")
+    return tqdm(
+        total=total,
+        desc=f"simulate {name}",
+        unit="s sim",
+        bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} s [{elapsed}<{remaining}{postfix}]",
+    )
 
 
 def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | None:
@@ -167,7 +172,8 @@ def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | N
     if trajectory is not None and len(trajectory["t"]):
         last = {k: np.asarray(v[-1]) for k, v in trajectory.items()}
         text += (
-            f"; at the last good state (t = {float(last['t']):.4f} s) max alpha = {np.max(last['alpha']):.3g}, "
+            f"; at the last good state (t = {float(last['t']):.4f} s) "
+            f"max alpha = {np.max(last['alpha']):.3g}, "
             f"max beta = {np.max(last['beta']):.3g}, max I = {np.max(last['I']):.3g}, "
             f"max |w| = {np.max(np.abs(last['w'])):.3g}, max |v| = {np.max(np.abs(last['v'])):.3g}"
         )
@@ -185,13 +191,17 @@ def fig1_claims(scenario: Scenario, run_metrics: dict, velocity_tolerance=VELOCI
     return [
         Claim("min pairwise distance over the run > r", m["min_distance"], r, m["min_distance"] > r),
         Claim(
-            "all robots inside the region at the end", m["fraction_inside_final"], 1.0,
+            "all robots inside the region at the end",
+            m["fraction_inside_final"],
+            1.0,
             m["fraction_inside_final"] >= 1.0,
         ),
         Claim("final pairwise distances > R", m["final_min_distance"], R, m["final_min_distance"] > R),
         Claim(
-            "velocities match the region's (max |v_i - dx_0/dt|)", m["final_max_velocity_error"],
-            velocity_tolerance, m["final_max_velocity_error"] <= velocity_tolerance,
+            "velocities match the region's (max |v_i - dx_0/dt|)",
+            m["final_max_velocity_error"],
+            velocity_tolerance,
+            m["final_max_velocity_error"] <= velocity_tolerance,
         ),
     ]
 
@@ -211,7 +221,10 @@ def theorem_condition(scenario: Scenario) -> dict:
     eta = scenario.data["gains"]["eta"]
     required = delta0 / lam
     return {
-        "eta": eta, "delta0": delta0, "lambda_min": lam, "required_eta": required,
+        "eta": eta,
+        "delta0": delta0,
+        "lambda_min": lam,
+        "required_eta": required,
         "holds": eta >= required,
     }
 
@@ -219,8 +232,10 @@ def theorem_condition(scenario: Scenario) -> dict:
 def summary_lines(result: Result) -> list[str]:
     """The CLI's printed summary."""
     m = result.metrics
-    lines = [f"scenario {result.scenario.name!r}: N = {result.config.num_robots}, "
-             f"t_final = {result.config.num_steps * result.config.dt:g} s, dt = {result.config.dt:g}"]
+    lines = [
+        f"scenario {result.scenario.name!r}: N = {result.config.num_robots}, "
+        f"t_final = {result.config.num_steps * result.config.dt:g} s, dt = {result.config.dt:g}"
+    ]
     if m["completed"]:
         lines.append(f"completed t = {m['final_time']:.4g} s without events")
     else:
@@ -228,7 +243,9 @@ def summary_lines(result: Result) -> list[str]:
     until = "" if m["completed"] else f" (measured on the last good state, t = {m['final_time']:.4f} s)"
     lines.append("Fig. 1 claims" + until + ":")
     for c in result.claims():
-        lines.append(f"  [{'held' if c.held else 'NOT held'}] {c.text}: {c.value:.4g} (threshold {c.threshold:g})")
+        lines.append(
+            f"  [{'held' if c.held else 'NOT held'}] {c.text}: {c.value:.4g} (threshold {c.threshold:g})"
+        )
     th = result.theorem_condition()
     lines.append(
         f"theorem condition eta >= delta0 / lambda_min(L + Lambda): eta = {th['eta']:g}, "

@@ -40,17 +40,38 @@ def test_matches_independent_numpy_model_over_half_a_second(paper):
         np.testing.assert_allclose(result.trajectory[name], ref, rtol=1e-11, atol=1e-12, err_msg=name)
 
 
-@pytest.mark.parametrize("overrides", [
-    {"robots.model": "double_integrator", "robots.theta": [1.5], "robots.theta_hat0": [0.0], "gains.Gamma": [2.0],
-     "region.shape": "ellipse", "region.axes": [2.0, 1.0], "options.rho_mode": "with_region",
-     "graph.kind": "complete", "region.reference.kind": "static", "region.reference.offset": [0.5, 0.2]},
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {
+            "robots.model": "double_integrator",
+            "robots.theta": [1.5],
+            "robots.theta_hat0": [0.0],
+            "gains.Gamma": [2.0],
+            "region.shape": "ellipse",
+            "region.axes": [2.0, 1.0],
+            "options.rho_mode": "with_region",
+            "graph.kind": "complete",
+            "region.reference.kind": "static",
+            "region.reference.offset": [0.5, 0.2],
+        },
+    ],
+)
 def test_matches_numpy_model_on_other_options(paper, overrides):
     from numpy_reference import NumpyClosedLoop
 
     data = rr.preset("paper").data
-    data["region"] = {"shape": "ellipse", "axes": [2.0, 1.0], "offset": [0.1, 0.0], "reference": data["region"]["reference"]}
-    scenario = rr.Scenario.from_dict(data).replace(t_final=0.2, save_every=20, **{k: v for k, v in overrides.items() if not k.startswith("region.shape") and k != "region.axes"})
+    data["region"] = {
+        "shape": "ellipse",
+        "axes": [2.0, 1.0],
+        "offset": [0.1, 0.0],
+        "reference": data["region"]["reference"],
+    }
+    scenario = rr.Scenario.from_dict(data).replace(
+        t_final=0.2,
+        save_every=20,
+        **{k: v for k, v in overrides.items() if not k.startswith("region.shape") and k != "region.axes"},
+    )
     result = rr.simulate(scenario)
     states = NumpyClosedLoop(scenario.data).run(scenario.data, 200, 1e-3)[::20]
     for name in controller.STATE_FIELDS:
@@ -66,7 +87,9 @@ def test_scan_rollout_equals_python_loop_of_steps(paper_short):
     for _ in range(cfg.num_steps):
         loop = step(params, loop)
     for name in controller.STATE_FIELDS:
-        np.testing.assert_allclose(getattr(carry.state, name), getattr(loop.state, name), rtol=1e-13, atol=1e-14)
+        np.testing.assert_allclose(
+            getattr(carry.state, name), getattr(loop.state, name), rtol=1e-13, atol=1e-14
+        )
         np.testing.assert_allclose(rows[name][-1], getattr(loop.state, name), rtol=1e-13, atol=1e-14)
     assert int(carry.monitors.steps_done) == cfg.num_steps
 
@@ -86,7 +109,9 @@ def test_reference_acceleration_is_time_derivative_of_reference_velocity(paper):
     cfg, params = scenario.config(), scenario.params()
     field = controller.closed_loop(cfg)
     for row in range(1, len(result.trajectory["t"])):
-        state = controller.State(**{k: jnp.asarray(result.trajectory[k][row]) for k in controller.STATE_FIELDS})
+        state = controller.State(
+            **{k: jnp.asarray(result.trajectory[k][row]) for k in controller.STATE_FIELDS}
+        )
         t = jnp.asarray(result.trajectory["t"][row])
         rate, aux = field(t, state, params)
         _, dv_r = jax.jvp(lambda tt, ss: field(tt, ss, params)[1].v_r, (t, state), (jnp.ones_like(t), rate))
@@ -98,19 +123,30 @@ def _permuted(scenario, perm):
     inv = np.argsort(perm)
     n = len(perm)
     edges = [[float(inv[i]), float(inv[(i + 1) % n]), 1.0] for i in range(n)]
-    return scenario.replace(**{
-        "robots.x0": np.asarray(data["robots"]["x0"])[perm].tolist(),
-        "robots.v0": np.asarray(data["robots"]["v0"])[perm].tolist(),
-        "graph.kind": "edges", "graph.edges": edges, "graph.pinned": [int(inv[0])],
-    }) if "edges" in scenario.data["graph"] else _with_edges(scenario, perm, edges, inv)
+    return (
+        scenario.replace(
+            **{
+                "robots.x0": np.asarray(data["robots"]["x0"])[perm].tolist(),
+                "robots.v0": np.asarray(data["robots"]["v0"])[perm].tolist(),
+                "graph.kind": "edges",
+                "graph.edges": edges,
+                "graph.pinned": [int(inv[0])],
+            }
+        )
+        if "edges" in scenario.data["graph"]
+        else _with_edges(scenario, perm, edges, inv)
+    )
 
 
 def _with_edges(scenario, perm, edges, inv):
     data = scenario.data
     new = dict(data)
     new["graph"] = {"kind": "edges", "edges": edges, "pinned": [int(inv[0])], "pin_weight": 1.0}
-    new["robots"] = dict(data["robots"], x0=np.asarray(data["robots"]["x0"])[perm].tolist(),
-                         v0=np.asarray(data["robots"]["v0"])[perm].tolist())
+    new["robots"] = dict(
+        data["robots"],
+        x0=np.asarray(data["robots"]["x0"])[perm].tolist(),
+        v0=np.asarray(data["robots"]["v0"])[perm].tolist(),
+    )
     return rr.Scenario.from_dict(new)
 
 
@@ -119,20 +155,28 @@ def test_relabelling_robots_permutes_the_result(paper_short):
     base = rr.simulate(paper_short)
     permuted = rr.simulate(_permuted(paper_short, perm))
     for name in controller.STATE_FIELDS:
-        np.testing.assert_allclose(permuted.trajectory[name], base.trajectory[name][:, perm], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(
+            permuted.trajectory[name], base.trajectory[name][:, perm], rtol=1e-10, atol=1e-12
+        )
 
 
 @pytest.mark.parametrize("model, shift", [("two_link", [0.7, 0.0]), ("double_integrator", [0.7, -1.3])])
 def test_translating_robots_estimates_and_region_translates_the_result(paper_short, model, shift):
     """Two-link dynamics depend on x_y (the joint angle), so only x-shifts are symmetries there."""
-    over = {} if model == "two_link" else {"robots.model": model, "robots.theta": [2.0], "robots.theta_hat0": [0.0], "gains.Gamma": [1.0]}
+    over = (
+        {}
+        if model == "two_link"
+        else {"robots.model": model, "robots.theta": [2.0], "robots.theta_hat0": [0.0], "gains.Gamma": [1.0]}
+    )
     base_s = paper_short.replace(**over)
     data = base_s.data
-    shifted_s = base_s.replace(**{
-        "robots.x0": (np.asarray(data["robots"]["x0"]) + shift).tolist(),
-        "estimator.z0": (np.asarray(data["estimator"]["z0"]) + shift).tolist(),
-        "region.reference.offset": (np.asarray(data["region"]["reference"]["offset"]) + shift).tolist(),
-    })
+    shifted_s = base_s.replace(
+        **{
+            "robots.x0": (np.asarray(data["robots"]["x0"]) + shift).tolist(),
+            "estimator.z0": (np.asarray(data["estimator"]["z0"]) + shift).tolist(),
+            "region.reference.offset": (np.asarray(data["region"]["reference"]["offset"]) + shift).tolist(),
+        }
+    )
     base, shifted = rr.simulate(base_s), rr.simulate(shifted_s)
     for name in controller.STATE_FIELDS:
         expected = base.trajectory[name] + (np.asarray(shift) if name in ("x", "z") else 0.0)
@@ -144,7 +188,11 @@ def test_no_retrace_when_gain_values_change(paper_short):
     carry = integrate.init_carry(cfg, paper_short.params())
     integrate.run_segment(paper_short.params(), carry, cfg=cfg, blocks=2)
     before = integrate.TRACE_COUNTS["run_segment"]
-    for over in ({"gains.eta": 3.0}, {"gains.gamma": 2.0, "gains.K": [1.0, 5.0]}, {"collision.R": 0.7, "gains.l": [0.4]}):
+    for over in (
+        {"gains.eta": 3.0},
+        {"gains.gamma": 2.0, "gains.K": [1.0, 5.0]},
+        {"collision.R": 0.7, "gains.l": [0.4]},
+    ):
         params = paper_short.replace(**over).params()
         jax.block_until_ready(integrate.run_segment(params, carry, cfg=cfg, blocks=2))
     assert integrate.TRACE_COUNTS["run_segment"] == before
@@ -177,14 +225,22 @@ def test_barrier_crossing_flag():
 
     (Slower approaches make the barrier force, and with it the state, blow up first: that is
     reported as a divergence, see test_divergence_threshold_flag.)"""
-    scenario = rr.Scenario.from_dict({
-        "t_final": 0.5, "save_every": 1,
-        "robots": {"model": "double_integrator", "theta": [1.0], "theta_hat0": [1.0], "x0": [[-0.3, 0.0], [0.3, 0.0]],
-                   "v0": [[275.0, 0.0], [-275.0, 0.0]]},
-        "graph": {"kind": "path", "pinned": [0, 1]},
-        "gains": {"Gamma": [1.0]},
-        "region": {"reference": {"kind": "static"}},
-    })
+    scenario = rr.Scenario.from_dict(
+        {
+            "t_final": 0.5,
+            "save_every": 1,
+            "robots": {
+                "model": "double_integrator",
+                "theta": [1.0],
+                "theta_hat0": [1.0],
+                "x0": [[-0.3, 0.0], [0.3, 0.0]],
+                "v0": [[275.0, 0.0], [-275.0, 0.0]],
+            },
+            "graph": {"kind": "path", "pinned": [0, 1]},
+            "gains": {"Gamma": [1.0]},
+            "region": {"reference": {"kind": "static"}},
+        }
+    )
     m = rr.simulate(scenario).metrics
     assert m["barrier_crossed"] and not m["diverged"] and not m["completed"]
     assert m["event_robots"] == [0, 1]
@@ -194,11 +250,14 @@ def test_barrier_crossing_flag():
 
 def test_completed_run_metrics_static_region():
     """Robots already inside a static region: time_all_inside = 0 and the run completes."""
-    scenario = rr.Scenario.from_dict({
-        "t_final": 0.1, "save_every": 10,
-        "robots": {"x0": [[-0.3, 0.0], [0.3, 0.0], [0.0, 0.4]], "v0": [[0.0, 0.0]] * 3},
-        "region": {"radius": 2.0, "reference": {"kind": "static"}},
-    })
+    scenario = rr.Scenario.from_dict(
+        {
+            "t_final": 0.1,
+            "save_every": 10,
+            "robots": {"x0": [[-0.3, 0.0], [0.3, 0.0], [0.0, 0.4]], "v0": [[0.0, 0.0]] * 3},
+            "region": {"radius": 2.0, "reference": {"kind": "static"}},
+        }
+    )
     m = rr.simulate(scenario).metrics
     assert m["completed"] and m["status"] == "completed"
     assert m["time_all_inside"] == 0.0 and m["fraction_inside_final"] == 1.0

@@ -24,7 +24,9 @@ def hand_force(diff, r, R):
 @given(st.floats(0.0, 0.7), st.floats(0, 2 * np.pi))
 def test_pair_force_equals_hand_formula(d, phi):
     diff = jnp.array([d * np.cos(phi), d * np.sin(phi)])
-    np.testing.assert_allclose(collision.pair_force(diff, R_AV, R_SENSE), hand_force(diff, R_AV, R_SENSE), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        collision.pair_force(diff, R_AV, R_SENSE), hand_force(diff, R_AV, R_SENSE), rtol=1e-10, atol=1e-12
+    )
 
 
 def test_pair_force_zero_at_and_beyond_R_and_inside_r():
@@ -66,11 +68,15 @@ def hand_potential_grad_hess(x, z, offsets, sizes, shapes, l):
 def test_attraction_gradient_and_rate_equal_hand_formulas(x1, x2, z1, z2, v1, v2, w1, w2):
     shapes = ("circle", "ellipse")
     region = regions.RegionParams(
-        size=jnp.array([[1.0, 1.0], [2.0, 0.5]]), offset=jnp.array([[0.0, 0.0], [0.3, -0.2]]), l=jnp.array([0.1, 0.7])
+        size=jnp.array([[1.0, 1.0], [2.0, 0.5]]),
+        offset=jnp.array([[0.0, 0.0], [0.3, -0.2]]),
+        l=jnp.array([0.1, 0.7]),
     )
     x, z, v, w = (jnp.array(p) for p in ((x1, x2), (z1, z2), (v1, v2), (w1, w2)))
     grad, rate = regions.attraction(shapes, region, x, z, v, w)
-    g, H = hand_potential_grad_hess(*(np.asarray(a) for a in (x, z, region.offset, region.size)), shapes, np.asarray(region.l))
+    g, H = hand_potential_grad_hess(
+        *(np.asarray(a) for a in (x, z, region.offset, region.size)), shapes, np.asarray(region.l)
+    )
     np.testing.assert_allclose(grad, g, rtol=1e-10, atol=1e-12)
     np.testing.assert_allclose(rate, H @ np.asarray(v - w), rtol=1e-10, atol=1e-12)
 
@@ -78,12 +84,16 @@ def test_attraction_gradient_and_rate_equal_hand_formulas(x1, x2, z1, z2, v1, v2
 def test_indicator_is_zero_on_the_boundary():
     """[C8]: exactly on f = 0 the Hessian term 1{f > 0} ∇f ∇f^T vanishes."""
     region = regions.RegionParams(size=jnp.array([[1.0, 1.0]]), offset=jnp.zeros((1, 2)), l=jnp.array([1.0]))
-    _, rate = regions.attraction(("circle",), region, jnp.array([1.0, 0.0]), jnp.zeros(2), jnp.array([1.0, 0.0]), jnp.zeros(2))
+    _, rate = regions.attraction(
+        ("circle",), region, jnp.array([1.0, 0.0]), jnp.zeros(2), jnp.array([1.0, 0.0]), jnp.zeros(2)
+    )
     np.testing.assert_array_equal(rate, 0.0)
 
 
 def test_reference_derivatives_exact():
-    ref = regions.ReferenceParams(speed=jnp.array(1.5), amplitude=jnp.array(0.7), omega=jnp.array(2.0), offset=jnp.array([1.0, -1.0]))
+    ref = regions.ReferenceParams(
+        speed=jnp.array(1.5), amplitude=jnp.array(0.7), omega=jnp.array(2.0), offset=jnp.array([1.0, -1.0])
+    )
     t = 0.8
     x0, xd0, xdd0 = regions.reference_state("sine", ref, t)
     np.testing.assert_allclose(x0, [1.5 * t + 1.0, 0.7 * np.sin(2 * t) - 1.0])
@@ -106,7 +116,9 @@ def test_graph_builders_and_neighbor_sum_match_dense_laplacian():
         L = np.diag(A.sum(1)) - A
         q = rng.normal(size=(n, 2))
         np.testing.assert_allclose(graph.neighbor_sum(g, jnp.asarray(q)), L @ q, atol=1e-12)
-        np.testing.assert_allclose(graph.lambda_min(g), np.linalg.eigvalsh(L + np.diag(np.eye(n)[2]))[0], atol=1e-12)
+        np.testing.assert_allclose(
+            graph.lambda_min(g), np.linalg.eigvalsh(L + np.diag(np.eye(n)[2]))[0], atol=1e-12
+        )
 
 
 @pytest.mark.parametrize(

@@ -33,7 +33,9 @@ def hand_regressor(x, v, a, y):
 @settings(max_examples=50, deadline=None)
 @given(vec2, vec2, vec2, vec2)
 def test_autodiff_regressor_equals_hand_derived(x, v, a, y):
-    np.testing.assert_allclose(regressor(x, v, a, y), hand_regressor(*map(np.asarray, (x, v, a, y))), atol=1e-12)
+    np.testing.assert_allclose(
+        regressor(x, v, a, y), hand_regressor(*map(np.asarray, (x, v, a, y))), atol=1e-12
+    )
 
 
 @settings(max_examples=50, deadline=None)

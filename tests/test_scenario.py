@@ -12,7 +12,15 @@ from regionreach_jax import cli
 def test_paper_preset_has_the_papers_values(paper):
     d = paper.data
     assert d["t_final"] == 30.0 and d["dt"] == 0.001 and d["save_every"] == 10
-    assert d["gains"] == {"K": [3.0, 3.0], "Gamma": [1.0] * 4, "gamma": 15.0, "eta": 10.0, "l": [0.1], "alpha0": 1.0, "beta0": 1.0}
+    assert d["gains"] == {
+        "K": [3.0, 3.0],
+        "Gamma": [1.0] * 4,
+        "gamma": 15.0,
+        "eta": 10.0,
+        "l": [0.1],
+        "alpha0": 1.0,
+        "beta0": 1.0,
+    }
     assert d["robots"]["v0"] == [[0, -2], [0, 2], [0, -2], [0, 2]] * 2  # [C5]
     assert d["robots"]["theta_hat0"] == [0.0] * 4  # [C4]
     assert d["collision"] == {"r": 0.1, "R": 0.5}
@@ -28,13 +36,20 @@ def test_toml_and_json_round_trip(tmp_path, paper):
 
 
 def test_multiple_constraints_and_per_robot_rows():
-    s = rr.Scenario.from_dict({
-        "robots": {"x0": [[0, 0], [1, 0]], "v0": [[0, 0], [0, 0]], "theta": [[7, 2, 2, 2], [6, 2, 1, 1]]},
-        "estimator": {"z0": [[0, 0], [0.5, 0.5]]},
-        "region": {"constraints": [{"shape": "circle", "radius": 2.0}, {"shape": "ellipse", "axes": [3, 1], "offset": [0, 0.5]}]},
-        "gains": {"l": [0.1, 0.2]},
-        "graph": {"kind": "edges", "edges": [[0, 1, 0.5]], "pinned": [1], "pin_weight": [2.0]},
-    })
+    s = rr.Scenario.from_dict(
+        {
+            "robots": {"x0": [[0, 0], [1, 0]], "v0": [[0, 0], [0, 0]], "theta": [[7, 2, 2, 2], [6, 2, 1, 1]]},
+            "estimator": {"z0": [[0, 0], [0.5, 0.5]]},
+            "region": {
+                "constraints": [
+                    {"shape": "circle", "radius": 2.0},
+                    {"shape": "ellipse", "axes": [3, 1], "offset": [0, 0.5]},
+                ]
+            },
+            "gains": {"l": [0.1, 0.2]},
+            "graph": {"kind": "edges", "edges": [[0, 1, 0.5]], "pinned": [1], "pin_weight": [2.0]},
+        }
+    )
     cfg, params = s.config(), s.params()
     assert cfg.shapes == ("circle", "ellipse")
     np.testing.assert_allclose(params.region.size, [[2, 2], [3, 1]])
@@ -43,7 +58,10 @@ def test_multiple_constraints_and_per_robot_rows():
 
 
 BAD = [
-    ({"robots": {"x0": [[0, 0], [0.05, 0], [1, 1]], "v0": [[0, 0]] * 3}}, r"robots 0 and 1 start 0\.05 apart"),
+    (
+        {"robots": {"x0": [[0, 0], [0.05, 0], [1, 1]], "v0": [[0, 0]] * 3}},
+        r"robots 0 and 1 start 0\.05 apart",
+    ),
     ({"graph": {"kind": "edges", "edges": [[0, 1, 1.0], [2, 3, 1.0]]}}, "disconnected"),
     ({"graph": {"pinned": []}}, "no robot sees the region"),
     ({"graph": {"pin_weight": 0.0}}, "graph.pin_weight: must be > 0"),
@@ -102,7 +120,11 @@ def test_cli_simulate_writes_every_output(tmp_path, capsys):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["completed"] and metrics["final_time"] == pytest.approx(0.1)
     traj = np.load(out / "trajectory.npz")
-    assert traj["x"].shape == (11, 8, 2) and traj["theta_hat"].shape == (11, 8, 4) and traj["alpha"].shape == (11, 8)
+    assert (
+        traj["x"].shape == (11, 8, 2)
+        and traj["theta_hat"].shape == (11, 8, 4)
+        and traj["alpha"].shape == (11, 8)
+    )
     assert rr.load_scenario(out / "scenario.toml").data["t_final"] == 0.1
     printed = capsys.readouterr().out
     assert "Fig. 1 claims" in printed and "theorem condition" in printed
