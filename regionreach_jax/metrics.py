@@ -77,18 +77,28 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
         "completed": completed,
         "final_time": t_end,
         "status": mon.status,
+        "event_step": mon.event_step,
+        "steps_done": mon.steps_done,
         "event_robots": mon.event_robots,
         "event_fields": mon.event_fields,
         "event_values": mon.event_values,
     }
 
 
-def to_python(metrics: dict) -> dict:
-    """Host-side JSON-ready metrics of ONE run: floats (``None`` for NaN), bools, lists."""
+def to_python(metrics: dict, dt: float | None = None) -> dict:
+    """Host-side JSON-ready metrics of ONE run: floats (``None`` for NaN), bools, lists.
+
+    With ``dt``, event and final times are recomputed in double precision from the step
+    counts (a float32 run would otherwise report 0.9600000381 for step 960).
+    """
     out = {}
     for key in FLOAT_KEYS:
         value = float(np.asarray(metrics[key]))
         out[key] = None if np.isnan(value) else value
+    if dt is not None:
+        event_step = int(np.asarray(metrics["event_step"]))
+        out["event_time"] = event_step * dt if event_step >= 0 else None
+        out["final_time"] = int(np.asarray(metrics["steps_done"])) * dt
     for key in BOOL_KEYS:
         out[key] = bool(np.asarray(metrics[key]))
     status = int(np.asarray(metrics["status"]))

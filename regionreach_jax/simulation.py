@@ -133,7 +133,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
     trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     keep = np.concatenate([[True], np.diff(trajectory["t"]) > 0])
     trajectory = {k: v[keep] for k, v in trajectory.items()}
-    result_metrics = metrics.to_python(_summarize(params, carry, cfg=cfg))
+    result_metrics = metrics.to_python(_summarize(params, carry, cfg=cfg), dt=cfg.dt)
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory)
 
 
