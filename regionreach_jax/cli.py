@@ -53,6 +53,30 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _use_all_cores():
+    """On CPU one XLA program uses about one core: split ensembles over one host device per
+    core (unless the user set XLA_FLAGS). Must run before JAX initialises its backend."""
+    import os
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags:
+        count = os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
+
+
+def cmd_sweep(args) -> int:
+    _use_all_cores()
+    dtype = _enable_dtype(args.f32)
+    from . import sweep as sweep_lib
+
+    spec = sweep_lib.load_sweep(args.file)
+    rows = sweep_lib.sweep(spec, args.out, chunk_size=args.chunk_size, dtype=dtype, progress=not args.quiet)
+    lines = sweep_lib.summary_lines(rows, metric=args.metric)
+    print("\n".join(lines))
+    print(f"wrote {args.out}/results.csv ({len(rows)} rows), sweep.toml, base_scenario.toml")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="regionreach", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -65,6 +89,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--f32", action="store_true", help="float32 (default float64)")
     sim.add_argument("--quiet", action="store_true", help="no progress bar")
     sim.set_defaults(func=cmd_simulate)
+    sw = sub.add_parser("sweep", help="run a batched sweep of scenarios (resumable)")
+    sw.add_argument("file", help="sweep file (.toml)")
+    sw.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
+    sw.add_argument("--chunk-size", type=int, help="members per compiled batch (default: from memory)")
+    sw.add_argument("--f32", action="store_true", help="float32 (default float64)")
+    sw.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
+    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    sw.set_defaults(func=cmd_sweep)
     return parser
 
 

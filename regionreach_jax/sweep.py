@@ -1,0 +1,419 @@
+"""Batched gain sweeps: a base scenario plus axes, run as one compiled, vmapped ensemble.
+
+A sweep file (TOML) names a base scenario (a preset or a scenario file relative to the
+sweep file), overrides applied to it, and axes of dotted scenario keys. Members are the
+cartesian product of the axes (``grid``), their i-th values (``zip``) or ``samples`` random
+draws (``random``). Initial conditions can be one more axis: seeded perturbations of x0 and
+v0, each kept more than r apart.
+
+Every member differs from the others only in array values (``Params``), so the whole sweep
+compiles once. Members run in chunks (``vmap`` over the member axis, sharded over the local
+devices); each finished chunk is written to ``chunks/`` at once, so an interrupted sweep
+rerun with the same output folder skips finished chunks and ends with the same table.
+A member that diverges or crosses the barrier is frozen and reported; it never spoils the
+other members of its chunk, and a chunk whose members have all stopped stops stepping.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import hashlib
+import itertools
+import json
+import os
+import pathlib
+import tomllib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import integrate, metrics
+from .controller import Config, Params
+from .scenario import PRESETS, Scenario, load_scenario, preset
+
+MODES = ("grid", "zip", "random")
+_AXIS_KINDS = ("values", "linspace", "logspace", "uniform", "loguniform")
+STATUS_COLUMN = "status"
+IC_AXIS = "initial_conditions"
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file.
+
+    Attributes:
+      base: the base scenario with the overrides applied.
+      axes: axis key -> list of member values, in expansion order (one entry per member).
+      num_members: B.
+      source: the sweep file's text (saved beside the results).
+    """
+
+    base: Scenario
+    axes: dict
+    num_members: int
+    source: str
+    ic: dict
+
+    def member_overrides(self, index: int) -> dict:
+        return {key: values[index] for key, values in self.axes.items() if key != IC_AXIS}
+
+
+def _axis_values(key, spec, mode, rng, samples):
+    if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in _AXIS_KINDS:
+        raise ValueError(f"axes.{key}: expected one of {{{', '.join(_AXIS_KINDS)} = ...}}, got {spec!r}")
+    kind, arg = next(iter(spec.items()))
+    if kind == "values":
+        if not isinstance(arg, list) or not arg:
+            raise ValueError(f"axes.{key}.values: expected a non-empty list")
+        return list(arg)
+    if not isinstance(arg, list) or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in arg):
+        raise ValueError(f"axes.{key}.{kind}: expected a list of numbers, got {arg!r}")
+    if kind in ("linspace", "logspace"):
+        if len(arg) != 3:
+            raise ValueError(f"axes.{key}.{kind}: expected [start, stop, count], got {arg!r}")
+        start, stop, count = arg
+        if count != int(count) or count < 1:
+            raise ValueError(f"axes.{key}.{kind}: count must be a positive integer, got {count!r}")
+        fn = np.linspace if kind == "linspace" else np.logspace
+        return fn(start, stop, int(count)).tolist()
+    if mode != "random":
+        raise ValueError(f"axes.{key}.{kind}: random ranges need mode = 'random'")
+    if len(arg) != 2 or not arg[0] < arg[1]:
+        raise ValueError(f"axes.{key}.{kind}: expected [low, high] with low < high, got {arg!r}")
+    if kind == "uniform":
+        return rng.uniform(arg[0], arg[1], samples).tolist()
+    if arg[0] <= 0:
+        raise ValueError(f"axes.{key}.loguniform: bounds must be > 0, got {arg!r}")
+    return np.exp(rng.uniform(np.log(arg[0]), np.log(arg[1]), samples)).tolist()
+
+
+def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None = None) -> SweepSpec:
+    """Validate a sweep dict and expand its members.
+
+    Raises:
+      ValueError: naming the offending key (unknown field, empty axis, bad count, a value
+        that makes the scenario invalid, an axis that changes the static structure).
+    """
+    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown sweep key (known: {sorted(known)})")
+    base_name = data.get("base", "paper")
+    if not isinstance(base_name, str):
+        raise ValueError(f"base: expected a preset name or a scenario path, got {base_name!r}")
+    if base_name in PRESETS:
+        base = preset(base_name)
+    else:
+        path = (base_dir or pathlib.Path.cwd()) / base_name
+        if not path.exists():
+            raise ValueError(f"base: {base_name!r} is neither a preset ({sorted(PRESETS)}) nor a file")
+        base = load_scenario(path)
+    overrides = data.get("overrides", {})
+    if not isinstance(overrides, dict):
+        raise ValueError("overrides: expected a table of dotted scenario keys")
+    base = base.replace(**_flatten(overrides))
+    mode = data.get("mode", "grid")
+    if mode not in MODES:
+        raise ValueError(f"mode: {mode!r} is not one of {list(MODES)}")
+    seed = data.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool):
+        raise ValueError(f"seed: expected an integer, got {seed!r}")
+    samples = data.get("samples")
+    if mode == "random":
+        if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
+            raise ValueError(f"samples: mode = 'random' needs a positive integer count, got {samples!r}")
+    elif samples is not None:
+        raise ValueError("samples: only used with mode = 'random'")
+    axes_in = data.get("axes", {})
+    if not isinstance(axes_in, dict):
+        raise ValueError("axes: expected a table")
+    rng = np.random.default_rng(seed)
+    raw = {key: _axis_values(key, spec, mode, rng, samples) for key, spec in axes_in.items()}
+    ic = _parse_ic(data.get("initial_conditions", {}))
+    if ic["perturbations"] > 0:
+        raw[IC_AXIS] = list(range(ic["perturbations"]))
+    if not raw:
+        raise ValueError("axes: a sweep needs at least one axis (or initial_conditions.perturbations > 0)")
+    if mode == "grid":
+        keys = list(raw)
+        combos = list(itertools.product(*(raw[k] for k in keys)))
+        axes = {k: [c[i] for c in combos] for i, k in enumerate(keys)}
+    elif mode == "zip":
+        lengths = {k: len(v) for k, v in raw.items()}
+        if len(set(lengths.values())) != 1:
+            raise ValueError(f"axes: mode = 'zip' needs axes of equal length, got {lengths}")
+        axes = raw
+    else:
+        axes = {k: (v if len(v) == samples else [v[i % len(v)] for i in rng.integers(0, len(v), samples)])
+                for k, v in raw.items()}
+        if IC_AXIS in axes:
+            axes[IC_AXIS] = [int(i) for i in rng.integers(0, ic["perturbations"], samples)]
+    num = len(next(iter(axes.values())))
+    spec = SweepSpec(base=base, axes=axes, num_members=num, source=source, ic=dict(ic, seed=seed))
+    for key in axes:  # validate each axis' values once through the scenario checks
+        if key == IC_AXIS:
+            continue
+        for value in {json.dumps(v) for v in axes[key]}:
+            try:
+                base.replace(**{key: json.loads(value)})
+            except ValueError as err:
+                raise ValueError(f"axes.{key}: value {json.loads(value)!r} is invalid: {err}") from None
+    return spec
+
+
+def _flatten(table: dict, prefix: str = "") -> dict:
+    """``{"gains": {"eta": 1}}`` or ``{"gains.eta": 1}`` -> ``{"gains.eta": 1}``."""
+    out = {}
+    for key, value in table.items():
+        full = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(_flatten(value, full + "."))
+        else:
+            out[full] = value
+    return out
+
+
+def _parse_ic(table) -> dict:
+    known = {"perturbations", "x_scale", "v_scale"}
+    if not isinstance(table, dict) or set(table) - known:
+        raise ValueError(f"initial_conditions: unknown key {sorted(set(table) - known)} (known: {sorted(known)})")
+    count = table.get("perturbations", 0)
+    if not isinstance(count, int) or isinstance(count, bool) or count < 0:
+        raise ValueError(f"initial_conditions.perturbations: expected a count >= 0, got {count!r}")
+    scales = {k: table.get(k, 0.1) for k in ("x_scale", "v_scale")}
+    for k, v in scales.items():
+        if not isinstance(v, (int, float)) or v < 0:
+            raise ValueError(f"initial_conditions.{k}: expected a number >= 0, got {v!r}")
+    return {"perturbations": count, **scales}
+
+
+def load_sweep(path) -> SweepSpec:
+    path = pathlib.Path(path)
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not a valid TOML file: {err}") from None
+    return parse_sweep(data, source=text, base_dir=path.parent)
+
+
+def perturbed_initial_conditions(base: Scenario, ic: dict, index: int):
+    """x0, v0 of perturbation ``index``: Gaussian offsets, redrawn until all pairs exceed r."""
+    x0 = np.asarray(base.data["robots"]["x0"], float)
+    v0 = np.asarray(base.data["robots"]["v0"], float)
+    r = base.data["collision"]["r"]
+    rng = np.random.default_rng([ic["seed"], index])
+    for _ in range(1000):
+        x = x0 + ic["x_scale"] * rng.standard_normal(x0.shape)
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.diag(np.full(len(x), np.inf))
+        if d.min() > r:
+            return x.tolist(), (v0 + ic["v_scale"] * rng.standard_normal(v0.shape)).tolist()
+    raise ValueError("initial_conditions.x_scale: could not keep perturbed robots more than r apart")
+
+
+def member_scenario(spec: SweepSpec, index: int) -> Scenario:
+    """The full scenario of member ``index`` (what a single run of it would use)."""
+    overrides = spec.member_overrides(index)
+    if IC_AXIS in spec.axes:
+        x0, v0 = perturbed_initial_conditions(spec.base, spec.ic, spec.axes[IC_AXIS][index])
+        overrides.update({"robots.x0": x0, "robots.v0": v0})
+    return spec.base.replace(**overrides)
+
+
+def member_params(spec: SweepSpec, indices, dtype) -> Params:
+    """Stacked ``Params`` of the given members, ``[len(indices), ...]`` on every leaf."""
+    cfg = spec.base.config()
+    stacked = []
+    for i in indices:
+        scenario = member_scenario(spec, i)
+        if scenario.config() != cfg:
+            raise ValueError(f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})")
+        stacked.append(scenario.params(dtype))
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "blocks"))
+def _run_chunk_segment(params: Params, carry, *, cfg: Config, blocks: int):
+    """``blocks`` blocks of every member; skipped when every member has stopped."""
+    block = jax.vmap(integrate.make_block(cfg), in_axes=(0, 0))
+
+    def body(c, _):
+        mon = c.monitors
+        stopped = (mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps)
+        return jax.lax.cond(jnp.all(stopped), lambda x: x, lambda x: block(params, x), c), None
+
+    return jax.lax.scan(body, carry, None, length=blocks)[0]
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _init_chunk(params: Params, *, cfg: Config):
+    return jax.vmap(lambda p: integrate.init_carry(cfg, p))(params)
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _summarize_chunk(params: Params, carry, *, cfg: Config):
+    return jax.vmap(lambda p, c: metrics.summarize(cfg, p, c))(params, carry)
+
+
+def run_members(cfg: Config, params: Params, *, segments: int = 10) -> dict:
+    """Run a stacked batch of members to the end (or until all stopped); batched metrics."""
+    devices = jax.local_devices()
+    batch = jax.tree.leaves(params)[0].shape[0]
+    if len(devices) > 1 and batch % len(devices) == 0:
+        mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members"))
+        params = jax.device_put(params, sharding)
+    carry = _init_chunk(params, cfg=cfg)
+    total = integrate.num_blocks(cfg)
+    blocks = -(-total // min(segments, total))
+    for _ in range(-(-total // blocks)):
+        carry = _run_chunk_segment(params, carry, cfg=cfg, blocks=blocks)
+        mon = carry.monitors
+        if bool(jnp.all((mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps))):
+            break
+    return jax.tree.map(np.asarray, _summarize_chunk(params, carry, cfg=cfg))
+
+
+def metric_rows(batched: dict, dt: float) -> list[dict]:
+    """One JSON-ready metrics dict per member."""
+    batch = len(batched["status"])
+    return [metrics.to_python({k: v[i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
+
+
+def default_chunk_size(num_members: int, num_robots: int, num_devices: int) -> int:
+    """Members per chunk from a memory budget: no trajectories are kept, so a member costs
+    its carry and the vmapped intermediates (all-pairs arrays of ``N^2``); cap at 1024."""
+    try:
+        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        available = 4 << 30
+    per_member = 64 * 8 * (num_robots**2 + 64 * num_robots)  # generous bytes estimate
+    size = int(min(1024, max(num_devices, 0.25 * available / per_member), num_members))
+    return max(num_devices, size - size % num_devices)
+
+
+COLUMNS_TAIL = list(metrics.FLOAT_KEYS) + list(metrics.BOOL_KEYS) + ["event_robots", "event_fields", STATUS_COLUMN]
+
+
+def _axis_cell(value):
+    return json.dumps(value) if isinstance(value, list) else value
+
+
+def sweep(spec: SweepSpec, out_dir=None, *, chunk_size: int | None = None, dtype=None, progress: bool = False,
+          max_chunks: int | None = None) -> list[dict]:
+    """Run every member of a sweep; returns the results table (one dict per member).
+
+    With ``out_dir``, each finished chunk is written to ``out_dir/chunks/`` as it completes
+    and chunks already there (from the same sweep) are skipped, so an interrupted sweep
+    resumes without losing or repeating a member; ``results.csv`` is written at the end with
+    the sweep file and the resolved base scenario beside it. ``max_chunks`` stops after that
+    many new chunks (for tests of resumption).
+    """
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    cfg = spec.base.config()
+    devices = len(jax.local_devices())
+    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, devices)
+    if chunk < 1:
+        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
+    starts = list(range(0, spec.num_members, chunk))
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    chunk_dir = None
+    if out is not None:
+        chunk_dir = _prepare_output(spec, out, chunk)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=spec.num_members, desc="sweep", unit="member")
+    rows: list[dict] = []
+    new_chunks = 0
+    for c, start in enumerate(starts):
+        indices = list(range(start, min(start + chunk, spec.num_members)))
+        path = chunk_dir / f"chunk_{c:05d}.json" if chunk_dir else None
+        if path is not None and path.exists():
+            rows.extend(json.loads(path.read_text()))
+        else:
+            if max_chunks is not None and new_chunks >= max_chunks:
+                break
+            padded = indices + [indices[0]] * (chunk - len(indices))  # one shape: one compile
+            batched = run_members(cfg, member_params(spec, padded, dtype))
+            chunk_rows = []
+            for i, m in zip(indices, metric_rows(batched, cfg.dt)):
+                row = {"member": i}
+                row.update({k: _axis_cell(v[i]) for k, v in spec.axes.items()})
+                row.update({k: m[k] for k in COLUMNS_TAIL if k not in ("event_robots", "event_fields")})
+                row["event_robots"] = " ".join(map(str, m["event_robots"] or []))
+                row["event_fields"] = " ".join(m["event_fields"] or [])
+                row[STATUS_COLUMN] = m["status"]
+                chunk_rows.append(row)
+            if path is not None:
+                tmp = path.with_suffix(".tmp")
+                tmp.write_text(json.dumps(chunk_rows))
+                tmp.replace(path)  # atomic: a killed run never leaves half a chunk
+            rows.extend(chunk_rows)
+            new_chunks += 1
+        if bar is not None:
+            bar.update(len(indices))
+    if bar is not None:
+        bar.close()
+    if out is not None and len(rows) == spec.num_members:
+        write_table(rows, out / "results.csv")
+    return rows
+
+
+def _prepare_output(spec: SweepSpec, out: pathlib.Path, chunk: int) -> pathlib.Path:
+    out.mkdir(parents=True, exist_ok=True)
+    fingerprint = hashlib.sha256((spec.source + spec.base.to_toml() + f"chunk={chunk}").encode()).hexdigest()
+    state = out / "sweep_state.json"
+    if state.exists():
+        previous = json.loads(state.read_text())
+        if previous.get("fingerprint") != fingerprint:
+            raise ValueError(
+                f"{out}: holds results of a different sweep (or chunk size {previous.get('chunk_size')}); "
+                "use another --out folder or the same sweep file and --chunk-size"
+            )
+    else:
+        state.write_text(json.dumps({"fingerprint": fingerprint, "chunk_size": chunk}))
+    (out / "sweep.toml").write_text(spec.source)
+    spec.base.save(out / "base_scenario.toml")
+    chunk_dir = out / "chunks"
+    chunk_dir.mkdir(exist_ok=True)
+    return chunk_dir
+
+
+def write_table(rows: list[dict], path) -> None:
+    """``results.csv`` (and ``results.parquet`` when pyarrow is installed)."""
+    path = pathlib.Path(path)
+    columns = list(rows[0])
+    with path.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: ("" if row[k] is None else row[k]) for k in columns})
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ImportError:
+        return
+    pq.write_table(pa.Table.from_pylist(rows), path.with_suffix(".parquet"))
+
+
+def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", top: int = 5) -> list[str]:
+    counts = {s: sum(r[STATUS_COLUMN] == s for r in rows) for s in ("completed", "diverged", "barrier_crossed")}
+    lines = [f"{len(rows)} members: " + ", ".join(f"{n} {s}" for s, n in counts.items())]
+    done = [r for r in rows if r[STATUS_COLUMN] == "completed" and r[metric] is not None]
+    if done:
+        lines.append(f"best completed members by {metric}:")
+        for r in sorted(done, key=lambda r: r[metric])[:top]:
+            lines.append(f"  member {r['member']}: {metric} = {r[metric]:.4g}")
+    survivors = [r for r in rows if r["final_time"] is not None]
+    if survivors and not done:
+        best = max(survivors, key=lambda r: r["final_time"])
+        lines.append(f"longest survival: member {best['member']} reached t = {best['final_time']:.4g} s")
+    return lines
+
+
+__all__ = ["SweepSpec", "parse_sweep", "load_sweep", "sweep", "member_scenario", "summary_lines"]

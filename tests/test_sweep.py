@@ -1,0 +1,117 @@
+"""Sweeps: expansion, validation, batched members equal single runs, isolation, resumption."""
+
+import numpy as np
+import pytest
+
+import regionreach_jax as rr
+from regionreach_jax import sweep as sw
+
+BASE = {"base": "paper", "overrides": {"t_final": 0.05, "save_every": 10}}
+CHUNK = 4
+
+
+def spec(**extra):
+    return sw.parse_sweep({**BASE, **extra})
+
+
+def test_grid_and_zip_expansion():
+    grid = spec(axes={"gains.eta": {"values": [1.0, 2.0]}, "gains.gamma": {"linspace": [1, 3, 3]}})
+    assert grid.num_members == 6
+    assert grid.axes["gains.eta"] == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
+    assert grid.axes["gains.gamma"] == [1.0, 2.0, 3.0] * 2
+    zipped = spec(mode="zip", axes={"gains.eta": {"logspace": [0, 1, 2]}, "gains.K": {"values": [[1, 1], [2, 2]]}})
+    assert zipped.num_members == 2 and zipped.axes["gains.eta"] == [1.0, 10.0]
+    assert sw.member_scenario(zipped, 1).data["gains"]["K"] == [2, 2]
+
+
+def test_random_mode_is_seeded_and_in_range():
+    a = spec(mode="random", samples=50, seed=3, axes={"gains.eta": {"loguniform": [0.1, 10.0]}})
+    b = spec(mode="random", samples=50, seed=3, axes={"gains.eta": {"loguniform": [0.1, 10.0]}})
+    assert a.axes == b.axes and a.num_members == 50
+    assert all(0.1 <= v <= 10.0 for v in a.axes["gains.eta"])
+
+
+def test_initial_condition_perturbations_keep_robots_apart():
+    s = spec(initial_conditions={"perturbations": 5, "x_scale": 0.3, "v_scale": 0.1})
+    assert s.num_members == 5
+    for i in range(5):
+        x0 = np.asarray(sw.member_scenario(s, i).data["robots"]["x0"])
+        d = np.linalg.norm(x0[:, None] - x0[None], axis=-1) + np.eye(len(x0)) * 9
+        assert d.min() > 0.1
+    assert sw.member_scenario(s, 0).data["robots"]["x0"] != sw.member_scenario(s, 1).data["robots"]["x0"]
+
+
+@pytest.mark.parametrize("extra, message", [
+    ({"axes": {"gains.eta": {"values": [1.0]}}, "colour": 1}, "colour: unknown sweep key"),
+    ({"axes": {"gains.eta": {"values": []}}}, r"axes.gains.eta.values: expected a non-empty list"),
+    ({"axes": {"gains.eta": {"linspace": [1, 2, -3]}}}, "count must be a positive integer"),
+    ({"axes": {"gains.gamma": {"linspace": [-1, 2, 3]}}}, r"axes.gains.gamma: value -1.0 is invalid: gains.gamma: must be > 0"),
+    ({"axes": {"gains.kappa": {"values": [1.0]}}}, "gains.kappa: unknown scenario key"),
+    ({"axes": {"gains.eta": {"uniform": [0, 1]}}}, "random ranges need mode = 'random'"),
+    ({"mode": "zip", "axes": {"gains.eta": {"values": [1, 2]}, "gains.gamma": {"values": [1]}}}, "equal length"),
+    ({"mode": "random", "axes": {"gains.eta": {"uniform": [0, 1]}}}, "samples: mode = 'random' needs"),
+    ({"base": "nonexistent"}, "neither a preset"),
+    ({}, "at least one axis"),
+])
+def test_malformed_sweeps_get_clear_errors(extra, message):
+    with pytest.raises(ValueError, match=message):
+        spec(**extra)
+
+
+@pytest.fixture(scope="module")
+def mixed():
+    """Six members; member 2 diverges at once (a tiny divergence threshold)."""
+    return spec(mode="zip", axes={
+        "gains.eta": {"values": [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]},
+        "options.divergence_threshold": {"values": [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]},
+    })
+
+
+@pytest.fixture(scope="module")
+def mixed_rows(mixed):
+    return sw.sweep(mixed, chunk_size=CHUNK)
+
+
+def test_each_member_equals_its_single_run_and_a_bad_member_spoils_nothing(mixed, mixed_rows):
+    assert [r["status"] for r in mixed_rows] == ["completed", "completed", "diverged", "completed", "completed", "completed"]
+    for i, row in enumerate(mixed_rows):
+        single = rr.simulate(sw.member_scenario(mixed, i)).metrics
+        for key in ("min_distance", "final_max_velocity_error", "max_alpha", "max_abs_tau", "min_rho", "event_time"):
+            if single[key] is None:
+                assert row[key] is None
+            else:
+                np.testing.assert_allclose(row[key], single[key], rtol=1e-12, err_msg=f"member {i} {key}")
+
+
+def test_interrupted_sweep_resumes_to_the_identical_table(mixed, mixed_rows, tmp_path):
+    out = tmp_path / "sweep"
+    partial = sw.sweep(mixed, out, chunk_size=CHUNK, max_chunks=1)
+    assert len(partial) == CHUNK and not (out / "results.csv").exists()
+    resumed = sw.sweep(mixed, out, chunk_size=CHUNK)
+    assert resumed == mixed_rows
+    text = (out / "results.csv").read_text().splitlines()
+    assert text[0].startswith("member,gains.eta,options.divergence_threshold,min_distance")
+    assert len(text) == 1 + mixed.num_members
+    assert (out / "sweep.toml").exists() and (out / "base_scenario.toml").exists()
+    with pytest.raises(ValueError, match="different sweep"):
+        sw.sweep(mixed, out, chunk_size=CHUNK + 1)
+
+
+def test_two_host_devices_equal_one(mixed_rows, tmp_path):
+    """The same sweep sharded over 2 forced host devices (own process) gives the same table."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import jax, json; jax.config.update('jax_enable_x64', True)\n"
+        "from regionreach_jax import sweep as sw\n"
+        "assert len(jax.local_devices()) == 2\n"
+        f"spec = sw.parse_sweep({json.dumps({**BASE, 'mode': 'zip', 'axes': {'gains.eta': {'values': [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]}, 'options.divergence_threshold': {'values': [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]}}})})\n"
+        f"print(json.dumps(sw.sweep(spec, chunk_size={CHUNK})))\n"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout.strip().splitlines()[-1]) == mixed_rows
