@@ -1,7 +1,7 @@
 """Sweep throughput: member-steps per second of the vmapped ensemble, side by side with a
 Python loop of jitted single rollouts and with the NumPy implementation.
 
-Members are the paper preset with eta spread over [1, 20], 1,000 RK4 steps each (the
+Members are the paper preset with K_11 spread over [2.9, 3.1], 1,000 RK4 steps each (the
 preset escapes near t = 1.0 s, so the horizon is cut at 0.9 s to keep every member
 running: stopped members would make the ensemble look faster than it is).
 
@@ -50,12 +50,20 @@ def main(argv=None) -> dict:
     base = rr.preset("paper").replace(t_final=args.steps * 1e-3)
     cfg = base.config()
     rows = []
-    print(f"paper preset, {cfg.num_steps} steps, {jnp.dtype(dtype).name}, {len(jax.local_devices())} host devices")
+    print(
+        f"paper preset, {cfg.num_steps} steps, {jnp.dtype(dtype).name}, "
+        f"{len(jax.local_devices())} host devices"
+    )
     print(f"{'B':>6}{'vmap m-steps/s':>16}{'loop m-steps/s':>16}{'ratio':>8}{'compile s':>11}{'peak MB':>9}")
     single = jax.jit(lambda p: integrate.rollout(cfg, p, save=False)[0])
     for B in args.batches:
-        spec = sweep.parse_sweep({"base": "paper", "overrides": {"t_final": args.steps * 1e-3},
-                                  "axes": {"gains.eta": {"linspace": [1, 20, B]}}})
+        spec = sweep.parse_sweep(
+            {
+                "base": "paper",
+                "overrides": {"t_final": args.steps * 1e-3},
+                "axes": {"gains.K[0]": {"linspace": [2.9, 3.1, B]}},
+            }
+        )
         params = sweep.member_params(spec, range(B), dtype)
         t0 = time.perf_counter()
         jax.block_until_ready(sweep.run_members(cfg, params))  # compiles
@@ -67,14 +75,19 @@ def main(argv=None) -> dict:
         vmap_rate = B * cfg.num_steps / vmap_s
         loop_rate = None
         if B in args.loop_batches:
-            singles = [jax.tree.map(lambda a: a[i], params) for i in range(B)]
+            singles = [jax.tree.map(lambda a, i=i: a[i], params) for i in range(B)]
             jax.block_until_ready(single(singles[0]))
             t0 = time.perf_counter()
             for p in singles:
                 jax.block_until_ready(single(p))
             loop_rate = B * cfg.num_steps / (time.perf_counter() - t0)
-        row = {"B": B, "vmap_member_steps_per_s": vmap_rate, "loop_member_steps_per_s": loop_rate,
-               "compile_s": compile_s, "peak_rss_mb": peak_rss_mb()}
+        row = {
+            "B": B,
+            "vmap_member_steps_per_s": vmap_rate,
+            "loop_member_steps_per_s": loop_rate,
+            "compile_s": compile_s,
+            "peak_rss_mb": peak_rss_mb(),
+        }
         rows.append(row)
         ratio = f"{vmap_rate / loop_rate:8.2f}" if loop_rate else f"{'':>8}"
         loop_txt = f"{loop_rate:16.0f}" if loop_rate else f"{'-':>16}"
@@ -85,8 +98,13 @@ def main(argv=None) -> dict:
     reference.run(base.data, numpy_steps, cfg.dt)
     numpy_rate = numpy_steps / (time.perf_counter() - t0)
     print(f"NumPy (one member at a time; B = 64 costs 64x): {numpy_rate:.0f} member-steps/s")
-    result = {"rows": rows, "numpy_member_steps_per_s": numpy_rate, "dtype": jnp.dtype(dtype).name,
-              "devices": len(jax.local_devices()), "steps": cfg.num_steps}
+    result = {
+        "rows": rows,
+        "numpy_member_steps_per_s": numpy_rate,
+        "dtype": jnp.dtype(dtype).name,
+        "devices": len(jax.local_devices()),
+        "steps": cfg.num_steps,
+    }
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return result

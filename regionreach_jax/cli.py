@@ -7,6 +7,7 @@ Mirrors the Python API: ``simulate`` is :func:`regionreach_jax.simulate` on
 from __future__ import annotations
 
 import argparse
+import pathlib
 import sys
 
 
@@ -77,6 +78,23 @@ def cmd_sweep(args) -> int:
     return 0
 
 
+def cmd_plot_sweep(args) -> int:
+    import csv
+
+    from . import plotting
+
+    folder = pathlib.Path(args.dir)
+    table = folder / "results.csv"
+    if not table.exists():
+        raise ValueError(f"{table} not found: run `regionreach sweep FILE --out {folder}` first")
+    with table.open() as fh:
+        rows = list(csv.DictReader(fh))
+    name = f"sweep_{args.metric}_{args.x}_{args.y}.png".replace("/", "_")
+    plotting.sweep_map(rows, args.x, args.y, args.metric, folder / name)
+    print(f"wrote {folder / name}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="regionreach", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -97,6 +115,12 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
     sw.add_argument("--quiet", action="store_true", help="no progress bar")
     sw.set_defaults(func=cmd_sweep)
+    ps = sub.add_parser("plot-sweep", help="heatmap (grid) or scatter (random) of a sweep's results")
+    ps.add_argument("dir", help="a sweep's output folder")
+    ps.add_argument("--x", required=True, help="axis on x (a column of results.csv)")
+    ps.add_argument("--y", required=True, help="axis on y")
+    ps.add_argument("--metric", default="final_max_velocity_error", help="metric to colour by")
+    ps.set_defaults(func=cmd_plot_sweep)
     return parser
 
 

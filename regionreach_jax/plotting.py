@@ -163,3 +163,93 @@ def diagnostics(result, tau, path=None):
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def sweep_map(rows, x_axis, y_axis, metric, path=None, log=None):
+    """Heatmap (grid sweeps) or scatter (others) of ``metric`` over two axes.
+
+    Members that diverged or crossed the barrier are drawn distinctly (grey with a marker), and
+    a second panel maps when each member stopped (its event time; completed members at t_final).
+    """
+    for key in (x_axis, y_axis, metric):
+        if key not in rows[0]:
+            raise ValueError(f"{key!r} is not a column of the results (columns: {list(rows[0])})")
+    xs = np.array([float(r[x_axis]) for r in rows])
+    ys = np.array([float(r[y_axis]) for r in rows])
+    values = np.array([np.nan if r[metric] in (None, "") else float(r[metric]) for r in rows])
+    bad = np.array([r["status"] != "completed" for r in rows])
+    stop = np.array(
+        [
+            float(r["event_time"]) if r["event_time"] not in (None, "") else float(r["final_time"])
+            for r in rows
+        ]
+    )
+    ux, uy = np.unique(xs), np.unique(ys)
+    is_grid = len(ux) * len(uy) == len(rows) and len({(a, b) for a, b in zip(xs, ys)}) == len(rows)
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5))
+    log = log if log is not None else {ax: _looks_log(v) for ax, v in ((x_axis, ux), (y_axis, uy))}
+    if is_grid:
+        ix, iy = np.searchsorted(ux, xs), np.searchsorted(uy, ys)
+        grid_value = np.full((len(uy), len(ux)), np.nan)
+        grid_stop = np.full((len(uy), len(ux)), np.nan)
+        grid_bad = np.zeros((len(uy), len(ux)), bool)
+        grid_value[iy, ix] = np.where(bad, np.nan, values)
+        grid_stop[iy, ix] = stop
+        grid_bad[iy, ix] = bad
+        for ax, data, label, cmap in (
+            (axes[0], grid_value, metric, "viridis"),
+            (axes[1], grid_stop, "stop time [s] (event or t_final)", "magma"),
+        ):
+            ax.set_facecolor("0.75")  # diverged / crossed members: grey
+            mesh = ax.pcolormesh(
+                _edges(ux, log[x_axis]),
+                _edges(uy, log[y_axis]),
+                np.ma.masked_invalid(data),
+                cmap=cmap,
+                shading="flat",
+            )
+            fig.colorbar(mesh, ax=ax, label=label)
+        yy, xx = np.nonzero(grid_bad)
+        axes[0].plot(ux[xx], uy[yy], "x", color="crimson", ms=4, label="diverged / crossed")
+        if len(xx):
+            axes[0].legend(fontsize=8, loc="upper right")
+    else:
+        sc = axes[0].scatter(xs[~bad], ys[~bad], c=values[~bad], s=12, cmap="viridis")
+        axes[0].scatter(xs[bad], ys[bad], marker="x", color="0.5", s=10, label="diverged / crossed")
+        fig.colorbar(sc, ax=axes[0], label=metric)
+        axes[0].legend(fontsize=8)
+        sc = axes[1].scatter(xs, ys, c=stop, s=12, cmap="magma")
+        fig.colorbar(sc, ax=axes[1], label="stop time [s] (event or t_final)")
+    for ax in axes:
+        ax.set_xlabel(x_axis)
+        ax.set_ylabel(y_axis)
+        if log[x_axis]:
+            ax.set_xscale("log")
+        if log[y_axis]:
+            ax.set_yscale("log")
+    axes[0].set_title(f"{metric} (completed members)")
+    axes[1].set_title("survival: when each member stopped")
+    fig.suptitle(f"{sum(~bad)} of {len(rows)} members completed")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def _looks_log(values) -> bool:
+    values = np.asarray(values, float)
+    if len(values) < 3 or np.any(values <= 0):
+        return False
+    ratios = values[1:] / values[:-1]
+    return bool(np.allclose(ratios, ratios[0], rtol=1e-6) and ratios[0] > 1.05)
+
+
+def _edges(centers, log):
+    c = np.log10(centers) if log else np.asarray(centers, float)
+    if len(c) == 1:
+        e = np.array([c[0] - 0.5, c[0] + 0.5])
+    else:
+        mid = 0.5 * (c[1:] + c[:-1])
+        e = np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
+    return 10**e if log else e

@@ -69,7 +69,9 @@ def _axis_values(key, spec, mode, rng, samples):
         if not isinstance(arg, list) or not arg:
             raise ValueError(f"axes.{key}.values: expected a non-empty list")
         return list(arg)
-    if not isinstance(arg, list) or not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in arg):
+    if not isinstance(arg, list) or not all(
+        isinstance(a, (int, float)) and not isinstance(a, bool) for a in arg
+    ):
         raise ValueError(f"axes.{key}.{kind}: expected a list of numbers, got {arg!r}")
     if kind in ("linspace", "logspace"):
         if len(arg) != 3:
@@ -147,8 +149,10 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
             raise ValueError(f"axes: mode = 'zip' needs axes of equal length, got {lengths}")
         axes = raw
     else:
-        axes = {k: (v if len(v) == samples else [v[i % len(v)] for i in rng.integers(0, len(v), samples)])
-                for k, v in raw.items()}
+        axes = {
+            k: (v if len(v) == samples else [v[i % len(v)] for i in rng.integers(0, len(v), samples)])
+            for k, v in raw.items()
+        }
         if IC_AXIS in axes:
             axes[IC_AXIS] = [int(i) for i in rng.integers(0, ic["perturbations"], samples)]
     num = len(next(iter(axes.values())))
@@ -179,7 +183,9 @@ def _flatten(table: dict, prefix: str = "") -> dict:
 def _parse_ic(table) -> dict:
     known = {"perturbations", "x_scale", "v_scale"}
     if not isinstance(table, dict) or set(table) - known:
-        raise ValueError(f"initial_conditions: unknown key {sorted(set(table) - known)} (known: {sorted(known)})")
+        raise ValueError(
+            f"initial_conditions: unknown key {sorted(set(table) - known)} (known: {sorted(known)})"
+        )
     count = table.get("perturbations", 0)
     if not isinstance(count, int) or isinstance(count, bool) or count < 0:
         raise ValueError(f"initial_conditions.perturbations: expected a count >= 0, got {count!r}")
@@ -230,7 +236,9 @@ def member_params(spec: SweepSpec, indices, dtype) -> Params:
     for i in indices:
         scenario = member_scenario(spec, i)
         if scenario.config() != cfg:
-            raise ValueError(f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})")
+            raise ValueError(
+                f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})"
+            )
         stacked.append(scenario.params(dtype))
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
 
@@ -295,15 +303,24 @@ def default_chunk_size(num_members: int, num_robots: int, num_devices: int) -> i
     return max(num_devices, size - size % num_devices)
 
 
-COLUMNS_TAIL = list(metrics.FLOAT_KEYS) + list(metrics.BOOL_KEYS) + ["event_robots", "event_fields", STATUS_COLUMN]
+COLUMNS_TAIL = (
+    list(metrics.FLOAT_KEYS) + list(metrics.BOOL_KEYS) + ["event_robots", "event_fields", STATUS_COLUMN]
+)
 
 
 def _axis_cell(value):
     return json.dumps(value) if isinstance(value, list) else value
 
 
-def sweep(spec: SweepSpec, out_dir=None, *, chunk_size: int | None = None, dtype=None, progress: bool = False,
-          max_chunks: int | None = None) -> list[dict]:
+def sweep(
+    spec: SweepSpec,
+    out_dir=None,
+    *,
+    chunk_size: int | None = None,
+    dtype=None,
+    progress: bool = False,
+    max_chunks: int | None = None,
+) -> list[dict]:
     """Run every member of a sweep; returns the results table (one dict per member).
 
     With ``out_dir``, each finished chunk is written to ``out_dir/chunks/`` as it completes
@@ -402,7 +419,9 @@ def write_table(rows: list[dict], path) -> None:
 
 
 def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", top: int = 5) -> list[str]:
-    counts = {s: sum(r[STATUS_COLUMN] == s for r in rows) for s in ("completed", "diverged", "barrier_crossed")}
+    counts = {
+        s: sum(r[STATUS_COLUMN] == s for r in rows) for s in ("completed", "diverged", "barrier_crossed")
+    }
     lines = [f"{len(rows)} members: " + ", ".join(f"{n} {s}" for s, n in counts.items())]
     done = [r for r in rows if r[STATUS_COLUMN] == "completed" and r[metric] is not None]
     if done:

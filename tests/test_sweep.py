@@ -19,7 +19,9 @@ def test_grid_and_zip_expansion():
     assert grid.num_members == 6
     assert grid.axes["gains.eta"] == [1.0, 1.0, 1.0, 2.0, 2.0, 2.0]
     assert grid.axes["gains.gamma"] == [1.0, 2.0, 3.0] * 2
-    zipped = spec(mode="zip", axes={"gains.eta": {"logspace": [0, 1, 2]}, "gains.K": {"values": [[1, 1], [2, 2]]}})
+    zipped = spec(
+        mode="zip", axes={"gains.eta": {"logspace": [0, 1, 2]}, "gains.K": {"values": [[1, 1], [2, 2]]}}
+    )
     assert zipped.num_members == 2 and zipped.axes["gains.eta"] == [1.0, 10.0]
     assert sw.member_scenario(zipped, 1).data["gains"]["K"] == [2, 2]
 
@@ -41,30 +43,45 @@ def test_initial_condition_perturbations_keep_robots_apart():
     assert sw.member_scenario(s, 0).data["robots"]["x0"] != sw.member_scenario(s, 1).data["robots"]["x0"]
 
 
-@pytest.mark.parametrize("extra, message", [
-    ({"axes": {"gains.eta": {"values": [1.0]}}, "colour": 1}, "colour: unknown sweep key"),
-    ({"axes": {"gains.eta": {"values": []}}}, r"axes.gains.eta.values: expected a non-empty list"),
-    ({"axes": {"gains.eta": {"linspace": [1, 2, -3]}}}, "count must be a positive integer"),
-    ({"axes": {"gains.gamma": {"linspace": [-1, 2, 3]}}}, r"axes.gains.gamma: value -1.0 is invalid: gains.gamma: must be > 0"),
-    ({"axes": {"gains.kappa": {"values": [1.0]}}}, "gains.kappa: unknown scenario key"),
-    ({"axes": {"gains.eta": {"uniform": [0, 1]}}}, "random ranges need mode = 'random'"),
-    ({"mode": "zip", "axes": {"gains.eta": {"values": [1, 2]}, "gains.gamma": {"values": [1]}}}, "equal length"),
-    ({"mode": "random", "axes": {"gains.eta": {"uniform": [0, 1]}}}, "samples: mode = 'random' needs"),
-    ({"base": "nonexistent"}, "neither a preset"),
-    ({}, "at least one axis"),
-])
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        ({"axes": {"gains.eta": {"values": [1.0]}}, "colour": 1}, "colour: unknown sweep key"),
+        ({"axes": {"gains.eta": {"values": []}}}, r"axes.gains.eta.values: expected a non-empty list"),
+        ({"axes": {"gains.eta": {"linspace": [1, 2, -3]}}}, "count must be a positive integer"),
+        (
+            {"axes": {"gains.gamma": {"linspace": [-1, 2, 3]}}},
+            r"axes.gains.gamma: value -1.0 is invalid: gains.gamma: must be > 0",
+        ),
+        ({"axes": {"gains.kappa": {"values": [1.0]}}}, "gains.kappa: unknown scenario key"),
+        ({"axes": {"gains.eta": {"uniform": [0, 1]}}}, "random ranges need mode = 'random'"),
+        (
+            {"mode": "zip", "axes": {"gains.eta": {"values": [1, 2]}, "gains.gamma": {"values": [1]}}},
+            "equal length",
+        ),
+        ({"mode": "random", "axes": {"gains.eta": {"uniform": [0, 1]}}}, "samples: mode = 'random' needs"),
+        ({"base": "nonexistent"}, "neither a preset"),
+        ({}, "at least one axis"),
+    ],
+)
 def test_malformed_sweeps_get_clear_errors(extra, message):
     with pytest.raises(ValueError, match=message):
         spec(**extra)
 
 
+MIXED = {
+    "mode": "zip",
+    "axes": {
+        "gains.eta": {"values": [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]},
+        "options.divergence_threshold": {"values": [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]},
+    },
+}
+
+
 @pytest.fixture(scope="module")
 def mixed():
     """Six members; member 2 diverges at once (a tiny divergence threshold)."""
-    return spec(mode="zip", axes={
-        "gains.eta": {"values": [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]},
-        "options.divergence_threshold": {"values": [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]},
-    })
+    return spec(**MIXED)
 
 
 @pytest.fixture(scope="module")
@@ -73,10 +90,24 @@ def mixed_rows(mixed):
 
 
 def test_each_member_equals_its_single_run_and_a_bad_member_spoils_nothing(mixed, mixed_rows):
-    assert [r["status"] for r in mixed_rows] == ["completed", "completed", "diverged", "completed", "completed", "completed"]
+    assert [r["status"] for r in mixed_rows] == [
+        "completed",
+        "completed",
+        "diverged",
+        "completed",
+        "completed",
+        "completed",
+    ]
     for i, row in enumerate(mixed_rows):
         single = rr.simulate(sw.member_scenario(mixed, i)).metrics
-        for key in ("min_distance", "final_max_velocity_error", "max_alpha", "max_abs_tau", "min_rho", "event_time"):
+        for key in (
+            "min_distance",
+            "final_max_velocity_error",
+            "max_alpha",
+            "max_abs_tau",
+            "min_rho",
+            "event_time",
+        ):
             if single[key] is None:
                 assert row[key] is None
             else:
@@ -108,10 +139,36 @@ def test_two_host_devices_equal_one(mixed_rows, tmp_path):
         "import jax, json; jax.config.update('jax_enable_x64', True)\n"
         "from regionreach_jax import sweep as sw\n"
         "assert len(jax.local_devices()) == 2\n"
-        f"spec = sw.parse_sweep({json.dumps({**BASE, 'mode': 'zip', 'axes': {'gains.eta': {'values': [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]}, 'options.divergence_threshold': {'values': [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]}}})})\n"
+        f"spec = sw.parse_sweep({json.dumps({**BASE, **MIXED})})\n"
         f"print(json.dumps(sw.sweep(spec, chunk_size={CHUNK})))\n"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    done = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        [sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=600
+    )
     assert done.returncode == 0, done.stderr
     assert json.loads(done.stdout.strip().splitlines()[-1]) == mixed_rows
+
+
+def test_cli_sweep_and_plot(tmp_path, capsys):
+    from regionreach_jax import cli
+
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(
+        'base = "paper"\n[overrides]\nt_final = 0.05\nsave_every = 10\n'
+        '[axes]\n"gains.eta" = { logspace = [-1, 1, 2] }\n"gains.gamma" = { values = [5.0, 15.0] }\n'
+    )
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(sweep_file), "--out", str(out), "--chunk-size", str(CHUNK), "--quiet"]) == 0
+    assert "4 members: 4 completed" in capsys.readouterr().out
+    assert (
+        cli.main(
+            ["plot-sweep", str(out), "--x", "gains.eta", "--y", "gains.gamma", "--metric", "min_distance"]
+        )
+        == 0
+    )
+    assert (out / "sweep_min_distance_gains.eta_gains.gamma.png").stat().st_size > 0
+    assert (
+        cli.main(["plot-sweep", str(out), "--x", "gains.eta", "--y", "gains.K", "--metric", "min_distance"])
+        == 2
+    )
