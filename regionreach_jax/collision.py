@@ -10,7 +10,8 @@ an event reported by the integrator, never a silent state). ``V`` depends on ``x
 through ``s = d^2``, so the force is ``2 V'(s) (x_i - x_j)``: no square root, finite
 gradients even where two robots coincide.
 
-This module holds the all-pairs lift (``O(N^2)``, right for small swarms).
+This module holds the all-pairs lift (``O(N^2)``, right for small swarms). Positions are
+``[N, 2, *B]``; trailing ``*B`` axes are ensemble members (see ``sweep.py``).
 """
 
 from __future__ import annotations
@@ -28,35 +29,41 @@ def pair_potential(s, r, R) -> jax.Array:
 
 
 def pair_force(diff, r, R) -> jax.Array:
-    """``Δω^ij = ∂V_ij/∂x_i`` for ``diff = x_i - x_j`` (``[2]``)."""
-    s = jnp.sum(diff**2)
-    return 2.0 * jax.grad(pair_potential)(s, r, R) * diff
+    """``Δω^ij = ∂V_ij/∂x_i`` for one pair, ``diff = x_i - x_j`` (``[2, *B]``)."""
+    s = jnp.sum(diff**2, axis=0)
+    return 2.0 * _potential_slope(s, r, R) * diff
+
+
+def _potential_slope(s, r, R):
+    """``dV/ds`` elementwise (each entry of ``s`` is its own pair)."""
+    return jax.grad(lambda s_: jnp.sum(pair_potential(s_, r, R)))(s)
 
 
 def pairwise_differences(x) -> jax.Array:
-    """``[N, N, 2]`` array of ``x_i - x_j``."""
-    return x[:, None, :] - x[None, :, :]
+    """``[N, N, 2, *B]`` array of ``x_i - x_j``."""
+    return x[:, None] - x[None, :]
 
 
 def all_pairs_forces(x, r, R) -> jax.Array:
-    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2]`` (diagonal terms are 0 by [C8])."""
+    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2, *B]`` (diagonal terms are 0 by [C8])."""
     diff = pairwise_differences(x)
-    forces = jax.vmap(jax.vmap(pair_force, (0, None, None)), (0, None, None))(diff, r, R)
-    return jnp.sum(forces, axis=1)
+    s = jnp.sum(diff**2, axis=2)
+    return jnp.sum(2.0 * _potential_slope(s, r, R)[:, :, None] * diff, axis=1)
 
 
 def squared_distances(x) -> jax.Array:
-    """``[N, N]`` squared pairwise distances with ``+inf`` on the diagonal."""
-    s = jnp.sum(pairwise_differences(x) ** 2, axis=-1)
-    return jnp.where(jnp.eye(x.shape[0], dtype=bool), jnp.inf, s)
+    """``[N, N, *B]`` squared pairwise distances with ``+inf`` on the diagonal."""
+    s = jnp.sum(pairwise_differences(x) ** 2, axis=2)
+    eye = jnp.eye(x.shape[0], dtype=bool).reshape(s.shape[:2] + (1,) * (s.ndim - 2))
+    return jnp.where(eye, jnp.inf, s)
 
 
 def closest_pairs(x, threshold2):
     """Smallest squared pairwise distance and the robots within ``sqrt(threshold2)`` of another.
 
     Returns:
-      ``(min_s, close)``: ``[]`` smallest ``d^2`` and ``[N]`` bool mask of robots having a
-      partner at ``d^2 <= threshold2``.
+      ``(min_s, close)``: ``[*B]`` smallest ``d^2`` and ``[N, *B]`` bool mask of robots
+      having a partner at ``d^2 <= threshold2``.
     """
     s = squared_distances(x)
-    return jnp.min(s), jnp.any(s <= threshold2, axis=1)
+    return jnp.min(s, axis=(0, 1)), jnp.any(s <= threshold2, axis=1)

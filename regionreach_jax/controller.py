@@ -40,6 +40,8 @@ RHO_MODES = ("neighbors", "with_region")
 class State:
     """What evolves: 15 numbers per robot for the two-link model (``p = 2``, ``dim θ = 4``).
 
+    Shapes are for one run; an ensemble laid out member-minor adds trailing axes ``*B``.
+
     Attributes:
       x: ``[N, 2]`` positions.            v: ``[N, 2]`` velocities ``ẋ_i``.
       theta_hat: ``[N, P]`` estimates ``θ̂_i``.
@@ -80,6 +82,9 @@ class InitialConditions:
 @dataclasses.dataclass(frozen=True)
 class Params:
     """Every number that may be swept or differentiated (arrays only: no retrace on change).
+
+    Shapes are for one run; a member-minor ensemble adds trailing axes ``*B`` to every float
+    leaf (``graph.senders``/``receivers`` are structure and stay shared).
 
     Attributes:
       theta: ``[N, P]`` true robot parameters ``θ_i``.
@@ -154,7 +159,7 @@ class Aux(NamedTuple):
 def initial_state(params: Params) -> State:
     """``State`` at ``t = 0`` from the initial conditions and ``α(0)``, ``β(0)``."""
     ic = params.init
-    ones = jnp.ones(ic.x0.shape[0], dtype=ic.x0.dtype)
+    ones = jnp.ones_like(ic.x0[:, 0])  # [N, *B]
     return State(
         x=ic.x0,
         v=ic.v0,
@@ -168,14 +173,28 @@ def initial_state(params: Params) -> State:
 
 
 def _safe_norm(x):
-    """Euclidean norm over the last axis with a finite (zero) gradient at 0 (double-where)."""
-    s = jnp.sum(x**2, axis=-1)
+    """Euclidean norm over the component axis 1 with a finite (zero) gradient at 0 (double-where)."""
+    s = jnp.sum(x**2, axis=1)
     nonzero = s > 0
     return jnp.where(nonzero, jnp.sqrt(jnp.where(nonzero, s, 1.0)), 0.0)
 
 
+def _dot(a, b):
+    """Per-robot dot product over the component axis 1."""
+    return jnp.sum(a * b, axis=1)
+
+
+def _col(a):
+    """A per-robot scalar ``[N, *B]`` as a column ``[N, 1, *B]`` against ``[N, 2, *B]`` vectors."""
+    return jnp.expand_dims(a, 1)
+
+
 def closed_loop(cfg: Config):
     """The closed-loop vector field for a configuration.
+
+    Every array is robot-major (``[N, 2, *B]``, ``[N, *B]``) and every parameter may carry
+    trailing ensemble axes ``*B``: the same function steps one run or a whole batch of
+    members laid out member-minor (vectorised along the members; see ``sweep.py``).
 
     Returns:
       ``vector_field(t, state, params) -> (rate, aux)`` where ``rate`` is a :class:`State`
@@ -185,64 +204,41 @@ def closed_loop(cfg: Config):
     if cfg.rho_mode not in RHO_MODES:
         raise ValueError(f"unknown rho_mode {cfg.rho_mode!r}; expected one of {RHO_MODES}")
 
-    def attraction(x, z, v, w, region):
-        return regions.attraction(cfg.shapes, region, x, z, v, w)
-
-    def robot_control(x, v, theta_hat, theta, w_dot, v_r, a_r, K, Gamma, corrective):
-        """Eqs. 12, 14, 15 and the true dynamics for one robot."""
-        s = v - v_r
-        Y = robots.regressor(model, x, v, a_r, v_r)
-        tau = robots.matvec(Y, theta_hat) - K * s - corrective
-        theta_hat_dot = -Gamma * robots.matvec(Y.T, s)
-        v_dot = robots.acceleration(model, theta, x, v, tau)
-        return tau, theta_hat_dot, v_dot
-
     def vector_field(t, state: State, params: Params):
         x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
         graph = params.graph
-        pin = graph.pin[:, None]
+        pin = graph.pin
 
-        e = neighbor_sum(graph, state.z) + pin * (state.z - x0)
-        u = neighbor_sum(graph, state.w) + pin * (state.w - xd0)
+        e = neighbor_sum(graph, state.z) + _col(pin) * (state.z - x0)
+        u = neighbor_sum(graph, state.w) + _col(pin) * (state.w - xd0)
         I_dot = neighbor_sum(graph, state.w, lambda own, other: _safe_norm(own - other))
         if cfg.rho_mode == "with_region":
-            I_dot = I_dot + graph.pin * _safe_norm(state.w - xd0)
+            I_dot = I_dot + pin * _safe_norm(state.w - xd0)
 
         d_omega = collision.all_pairs_forces(state.x, params.r, params.R)
-        d_xi, d_xi_rate = jax.vmap(attraction, (0, 0, 0, 0, None))(
-            state.x, state.z, state.v, state.w, params.region
-        )
+        d_xi, d_xi_rate = regions.attraction(cfg.shapes, params.region, state.x, state.z, state.v, state.w)
 
         # [C8]: (1/ρ) Δω is 0 wherever Δω is 0, so an overflowing exp(η I) cannot make 0 * inf.
-        coupled = jnp.any(d_omega != 0, axis=-1)
+        coupled = jnp.any(d_omega != 0, axis=1)
         inv_rho = jnp.exp(params.eta * jnp.where(coupled, state.I, 0.0))
         rho = jnp.exp(-params.eta * state.I)
-        w_dot = -params.gamma * u - inv_rho[:, None] * d_omega
+        w_dot = -params.gamma * u - _col(inv_rho) * d_omega
 
         alpha, beta = state.alpha, state.beta
-        alpha_dot = -alpha * jnp.sum(e * (d_omega + d_xi + (state.v - state.w)), axis=-1)
-        beta_dot = -beta * jnp.sum((d_omega + e) * d_xi, axis=-1)
+        alpha_dot = -alpha * _dot(e, d_omega + d_xi + (state.v - state.w))
+        beta_dot = -beta * _dot(d_omega + e, d_xi)
 
-        v_r = state.w - alpha[:, None] * e - beta[:, None] * d_xi
-        a_r = (
-            w_dot
-            - alpha[:, None] * u
-            - alpha_dot[:, None] * e
-            - beta[:, None] * d_xi_rate
-            - beta_dot[:, None] * d_xi
+        v_r = state.w - _col(alpha) * e - _col(beta) * d_xi
+        a_r = w_dot - _col(alpha) * u - _col(alpha_dot) * e - _col(beta) * d_xi_rate - _col(beta_dot) * d_xi
+
+        # Eqs. 12, 14, 15; by linearity in θ, Y θ̂ is the left side at θ̂ and Y^T s its vjp.
+        s = state.v - v_r
+        y_theta_hat = robots.left_side(model, state.theta_hat, state.x, state.v, a_r, v_r)
+        tau = y_theta_hat - params.K * s - (e + d_xi + d_omega)
+        theta_hat_dot = -params.Gamma * robots.regressor_transpose_times(
+            model, state.theta_hat, state.x, state.v, a_r, v_r, s
         )
-        tau, theta_hat_dot, v_dot = jax.vmap(robot_control, (0, 0, 0, 0, 0, 0, 0, None, None, 0))(
-            state.x,
-            state.v,
-            state.theta_hat,
-            params.theta,
-            w_dot,
-            v_r,
-            a_r,
-            params.K,
-            params.Gamma,
-            e + d_xi + d_omega,
-        )
+        v_dot = robots.acceleration(model, params.theta, state.x, state.v, tau)
         rate = State(
             x=state.v,
             v=v_dot,

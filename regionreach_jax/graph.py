@@ -34,8 +34,11 @@ class Graph:
     Attributes:
       senders: ``[E]`` int32, the ``j`` of each directed edge ``i <- j``.
       receivers: ``[E]`` int32, the ``i`` of each directed edge.
-      weights: ``[E]`` float, ``a_ij`` (the same value on both directions of an edge).
-      pin: ``[N]`` float, ``a_i0``.
+      weights: ``[E, *B]`` float, ``a_ij`` (the same value on both directions of an edge).
+      pin: ``[N, *B]`` float, ``a_i0``.
+
+    ``senders`` and ``receivers`` are structure: members of an ensemble share them, while
+    the weights may carry trailing member axes ``*B``.
     """
 
     senders: jax.Array
@@ -45,7 +48,7 @@ class Graph:
 
     @property
     def num_robots(self) -> int:
-        return self.pin.shape[-1]
+        return self.pin.shape[0]
 
 
 def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - other) -> jax.Array:
@@ -53,7 +56,7 @@ def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - ot
 
     Args:
       graph: the communication graph.
-      values: ``[N, ...]`` per-robot quantity ``q``.
+      values: ``[N, 2, *B]`` or ``[N, *B]`` per-robot quantity ``q`` (``*B``: members).
       fn: pairwise term; the default gives the Laplacian action ``Σ_j a_ij (q_i - q_j)``.
 
     Returns:
@@ -62,7 +65,9 @@ def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - ot
     own = values[graph.receivers]
     other = values[graph.senders]
     term = fn(own, other)
-    weights = graph.weights.reshape(graph.weights.shape + (1,) * (term.ndim - 1))
+    weights = graph.weights  # [E, *B]: a component axis of the term sits between E and *B
+    if term.ndim > weights.ndim:
+        weights = jnp.expand_dims(weights, 1)
     return jax.ops.segment_sum(
         weights * term, graph.receivers, num_segments=graph.num_robots, indices_are_sorted=True
     )

@@ -97,48 +97,66 @@ class Carry:
 def all_inside(cfg: Config, params: Params, x, t) -> jax.Array:
     """Whether every robot satisfies every true constraint ``f_k(x_i - x_0(t) - c_k) <= 0``."""
     x0 = regions.reference_position(cfg.reference, params.reference, t)
-    f = jax.vmap(lambda xi: regions.constraint_values(cfg.shapes, params.region, xi, x0))(x)
-    return jnp.all(f <= 0)
+    f = regions.constraint_values(cfg.shapes, params.region, x, x0)  # [K, N, *B]
+    return jnp.all(f <= 0, axis=(0, 1))
+
+
+def batch_shape(params: Params) -> tuple:
+    """Trailing ensemble axes ``*B`` (``()`` for a single run): those of the scalar ``gamma``."""
+    return jnp.shape(params.gamma)
+
+
+def _per_robot_axes(leaf, num_batch: int) -> tuple:
+    """Axes of a state leaf between the robot axis and the ensemble axes."""
+    return tuple(range(1, leaf.ndim - num_batch))
 
 
 def init_carry(cfg: Config, params: Params) -> Carry:
     """The carry at ``t = 0``."""
     state = initial_state(params)
     dtype = state.x.dtype
+    batch = batch_shape(params)
     min_dist2, _ = collision.closest_pairs(state.x, params.r**2)
-    inside = all_inside(cfg, params, state.x, jnp.zeros((), dtype))
+    inside = all_inside(cfg, params, state.x, jnp.zeros(batch, dtype))
+    fields = len(STATE_FIELDS)
     monitors = Monitors(
         min_dist2=min_dist2,
-        min_rho=jnp.ones((), dtype),
-        max_alpha=jnp.max(state.alpha),
-        max_beta=jnp.max(state.beta),
-        max_abs_tau=jnp.zeros((), dtype),
-        status=jnp.array(RUNNING, jnp.int32),
-        event_step=jnp.array(-1, jnp.int32),
-        event_robots=jnp.zeros(cfg.num_robots, bool),
-        event_fields=jnp.zeros(len(STATE_FIELDS), bool),
-        event_values=jnp.zeros(len(STATE_FIELDS), dtype),
+        min_rho=jnp.ones(batch, dtype),
+        max_alpha=jnp.max(state.alpha, axis=0),
+        max_beta=jnp.max(state.beta, axis=0),
+        max_abs_tau=jnp.zeros(batch, dtype),
+        status=jnp.full(batch, RUNNING, jnp.int32),
+        event_step=jnp.full(batch, -1, jnp.int32),
+        event_robots=jnp.zeros((cfg.num_robots,) + batch, bool),
+        event_fields=jnp.zeros((fields,) + batch, bool),
+        event_values=jnp.zeros((fields,) + batch, dtype),
         inside_since=jnp.where(inside, 0.0, jnp.nan).astype(dtype),
-        steps_done=jnp.array(0, jnp.int32),
+        steps_done=jnp.zeros(batch, jnp.int32),
     )
     return Carry(state, monitors)
 
 
-def _bad_entries(state: State, threshold):
-    """Per field: any non-finite or too-large entry; per robot: the same over all fields."""
+def _bad_entries(state: State, threshold, num_batch: int):
+    """Per field ``[F, *B]``: any non-finite or too-large entry; per robot ``[N, *B]``: the same
+    over all fields."""
     field_bad, robot_bad = [], []
     for name in STATE_FIELDS:
         leaf = getattr(state, name)
         bad = ~jnp.isfinite(leaf) | (jnp.abs(leaf) > threshold)
-        per_robot = bad.reshape(bad.shape[0], -1).any(axis=1)
-        field_bad.append(per_robot.any())
+        per_robot = bad.any(axis=_per_robot_axes(leaf, num_batch))
+        field_bad.append(per_robot.any(axis=0))
         robot_bad.append(per_robot)
     return jnp.stack(field_bad), jnp.any(jnp.stack(robot_bad), axis=0)
 
 
-def _field_magnitudes(state: State) -> jax.Array:
-    """Largest ``|entry|`` of each state field (NaN if any entry is NaN)."""
-    return jnp.stack([jnp.max(jnp.abs(getattr(state, name))) for name in STATE_FIELDS])
+def _field_magnitudes(state: State, num_batch: int) -> jax.Array:
+    """Largest ``|entry|`` of each state field, ``[F, *B]`` (NaN if any entry is NaN)."""
+    return jnp.stack(
+        [
+            jnp.max(jnp.abs(leaf), axis=(0,) + _per_robot_axes(leaf, num_batch))
+            for leaf in (getattr(state, name) for name in STATE_FIELDS)
+        ]
+    )
 
 
 def make_step(cfg: Config):
@@ -148,14 +166,15 @@ def make_step(cfg: Config):
     def step(params: Params, carry: Carry) -> Carry:
         state, mon = carry.state, carry.monitors
         k = mon.steps_done
+        num_batch = len(batch_shape(params))
         dtype = state.x.dtype
         t = k.astype(dtype) * cfg.dt
         active = (mon.status == RUNNING) & (k < cfg.num_steps)
 
         new, aux = rk4_step(t, state, params)
         d2, close = collision.closest_pairs(new.x, params.r**2)
-        field_bad, robot_bad = _bad_entries(new, params.divergence_threshold)
-        diverged = jnp.any(field_bad)
+        field_bad, robot_bad = _bad_entries(new, params.divergence_threshold, num_batch)
+        diverged = jnp.any(field_bad, axis=0)
         barrier = ~diverged & (d2 <= params.r**2)
         event = active & (diverged | barrier)
         accept = active & ~event
@@ -164,11 +183,11 @@ def make_step(cfg: Config):
         state = jax.tree.map(keep, new, state)
         mon = Monitors(
             min_dist2=jnp.where(accept | (event & barrier), jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
-            min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho)), mon.min_rho),
-            max_alpha=keep(jnp.maximum(mon.max_alpha, jnp.max(new.alpha)), mon.max_alpha),
-            max_beta=keep(jnp.maximum(mon.max_beta, jnp.max(new.beta)), mon.max_beta),
+            min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho, axis=0)), mon.min_rho),
+            max_alpha=keep(jnp.maximum(mon.max_alpha, jnp.max(new.alpha, axis=0)), mon.max_alpha),
+            max_beta=keep(jnp.maximum(mon.max_beta, jnp.max(new.beta, axis=0)), mon.max_beta),
             max_abs_tau=jnp.where(
-                active, jnp.maximum(mon.max_abs_tau, jnp.max(jnp.abs(aux.tau))), mon.max_abs_tau
+                active, jnp.maximum(mon.max_abs_tau, jnp.max(jnp.abs(aux.tau), axis=(0, 1))), mon.max_abs_tau
             ),
             status=jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status).astype(
                 jnp.int32
@@ -176,7 +195,7 @@ def make_step(cfg: Config):
             event_step=jnp.where(event, k + 1, mon.event_step),
             event_robots=jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots),
             event_fields=jnp.where(event & diverged, field_bad, mon.event_fields),
-            event_values=jnp.where(event, _field_magnitudes(new), mon.event_values),
+            event_values=jnp.where(event, _field_magnitudes(new, num_batch), mon.event_values),
             inside_since=mon.inside_since,
             steps_done=jnp.where(accept, k + 1, k),
         )
@@ -220,15 +239,16 @@ def saved_row(carry: Carry, dt) -> dict:
 def make_segment(cfg: Config, blocks: int, *, save: bool = True):
     """``segment(params, carry) -> (carry, rows)``: ``blocks`` blocks in one ``lax.scan``.
 
-    Blocks of a stopped run (event, or past ``num_steps``) are skipped with ``lax.cond``;
-    under ``vmap`` that becomes a select, which is still correct (the steps are no-ops).
+    Blocks are skipped with ``lax.cond`` once every run (every member of a member-minor
+    ensemble) has stopped; until then stopped members step as no-ops. Under ``vmap`` the
+    cond becomes a select, which is still correct.
     """
     block = make_block(cfg)
 
     def segment(params: Params, carry: Carry):
         def body(carry, _):
             mon = carry.monitors
-            stopped = (mon.status != RUNNING) | (mon.steps_done >= cfg.num_steps)
+            stopped = jnp.all((mon.status != RUNNING) | (mon.steps_done >= cfg.num_steps))
             carry = jax.lax.cond(stopped, lambda c: c, lambda c: block(params, c), carry)
             return carry, (saved_row(carry, cfg.dt) if save else None)
 

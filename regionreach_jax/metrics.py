@@ -50,22 +50,22 @@ BOOL_KEYS = ("barrier_crossed", "diverged", "completed")
 
 
 def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
-    """Metrics of a finished rollout as a dict of scalar arrays (plus the event masks)."""
+    """Metrics of a finished rollout: ``[*B]`` arrays (plus the event masks, ``[N or F, *B]``)."""
     state, mon = carry.state, carry.monitors
     dtype = state.x.dtype
     t_end = mon.steps_done.astype(dtype) * cfg.dt
     x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t_end)
-    f = jax.vmap(lambda xi: regions.constraint_values(cfg.shapes, params.region, xi, x0))(state.x)
+    f = regions.constraint_values(cfg.shapes, params.region, state.x, x0)  # [K, N, *B]
     final_d2, _ = collision.closest_pairs(state.x, params.r**2)
-    velocity_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=-1))
+    velocity_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=1))  # [N, *B]
     completed = (mon.status == RUNNING) & (mon.steps_done == cfg.num_steps)
     nan = jnp.array(jnp.nan, dtype)
     return {
         "min_distance": jnp.sqrt(mon.min_dist2),
         "final_min_distance": jnp.sqrt(final_d2),
-        "final_max_violation": jnp.max(f),
-        "fraction_inside_final": jnp.mean(jnp.all(f <= 0, axis=-1).astype(dtype)),
-        "final_max_velocity_error": jnp.max(velocity_error),
+        "final_max_violation": jnp.max(f, axis=(0, 1)),
+        "fraction_inside_final": jnp.mean(jnp.all(f <= 0, axis=0).astype(dtype), axis=0),
+        "final_max_velocity_error": jnp.max(velocity_error, axis=0),
         "time_all_inside": jnp.where(completed, mon.inside_since, nan),
         "min_rho": mon.min_rho,
         "max_alpha": mon.max_alpha,

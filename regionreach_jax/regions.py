@@ -12,6 +12,9 @@ Paper symbols (MODEL.md "Region", eqs. 2-7):
   ``∇²P (v_i - w_i)`` from ``jax.jvp``; nothing here is differentiated by hand.
 * ``x_0(t)``, with ``ẋ_0`` and ``ẍ_0`` exact (forward-mode derivatives of ``x_0``).
 
+Layout: points are ``[N, 2, *B]`` (robot, component, then any ensemble axes); per-member
+parameters carry the same trailing ``*B`` (``size``: ``[K, 2, *B]``, ``l``: ``[K, *B]``).
+
 Reading [C8]: the indicator ``1{f > 0}`` in ``∇²P`` is 0 at ``f = 0`` exactly, which is what
 ``where(f > 0, f, 0)`` differentiates to (``max(0, f)`` would give 1/2 there).
 """
@@ -33,9 +36,9 @@ class RegionParams:
     """Numbers of the region's constraints (their shapes are static, in the config).
 
     Attributes:
-      size: ``[K, 2]``; circle: ``(radius, radius)``; ellipse: axes ``(A, B)``.
-      offset: ``[K, 2]``, ``c_k``.
-      l: ``[K]``, the potential gains ``l_k``.
+      size: ``[K, 2, *B]``; circle: ``(radius, radius)``; ellipse: axes ``(A, B)``.
+      offset: ``[K, 2, *B]``, ``c_k``.
+      l: ``[K, *B]``, the potential gains ``l_k``.
     """
 
     size: jax.Array
@@ -49,8 +52,8 @@ class ReferenceParams:
     """``x_0(t) = (speed t, amplitude sin(omega t)) + offset`` (``sine``) or ``offset`` (``static``).
 
     Attributes:
-      speed, amplitude, omega: ``[]``.
-      offset: ``[2]``.
+      speed, amplitude, omega: ``[*B]``.
+      offset: ``[2, *B]``.
     """
 
     speed: jax.Array
@@ -60,42 +63,49 @@ class ReferenceParams:
 
 
 def constraint_value(shape: str, size: jax.Array, delta: jax.Array) -> jax.Array:
-    """``f_k(Δ)`` for one constraint; ``delta`` is ``[2]``."""
+    """``f_k(Δ)`` for one constraint; ``delta`` is ``[N, 2, *B]``, ``size`` ``[2, *B]``.
+
+    Returns ``[N, *B]``.
+    """
     if shape == "circle":
-        return jnp.sum(delta**2) - size[0] ** 2
+        return jnp.sum(delta**2, axis=1) - size[0] ** 2
     if shape == "ellipse":
-        return jnp.sum((delta / size) ** 2) - 1.0
+        return jnp.sum((delta / size) ** 2, axis=1) - 1.0
     raise ValueError(f"unknown region shape {shape!r}; expected one of {SHAPES}")
 
 
 def constraint_values(shapes: tuple[str, ...], region: RegionParams, x, z) -> jax.Array:
-    """``[K]`` values ``f_k(x - z - c_k)`` for one point ``x`` and reference ``z`` (both ``[2]``)."""
+    """``[K, N, *B]`` values ``f_k(x_i - z_i - c_k)``; ``x`` is ``[N, 2, *B]``, ``z`` broadcasts."""
     return jnp.stack(
         [constraint_value(shape, region.size[k], x - z - region.offset[k]) for k, shape in enumerate(shapes)]
     )
 
 
 def potential(shapes: tuple[str, ...], region: RegionParams, x, z) -> jax.Array:
-    """``P(x; z)`` for one point (eq. 6)."""
+    """``P(x_i; z_i)`` for every robot (eq. 6), ``[N, *B]``."""
     f = constraint_values(shapes, region, x, z)
     violation = jnp.where(f > 0, f, 0.0)  # [C8]: derivative 0 at f = 0
-    return jnp.sum(0.5 * region.l * violation**2)
+    l = region.l.reshape(region.l.shape[:1] + (1,) + region.l.shape[1:])
+    return jnp.sum(0.5 * l * violation**2, axis=0)
 
 
 def attraction(shapes, region: RegionParams, x, z, v, w):
-    """``∇P(x; z)`` and its rate along the flow ``(ẋ, ż) = (v, w)``, for one robot.
+    """``∇P(x_i; z_i)`` and its rate along the flow ``(ẋ, ż) = (v, w)``, for every robot.
+
+    Each robot's potential depends on its own ``x_i, z_i`` only, so the gradient of the sum
+    over robots (and members) is every robot's own gradient.
 
     Returns:
-      ``(grad, rate)``, both ``[2]``: ``Δξ̂_i`` and ``dΔξ̂_i/dt = ∇²P (v - w)`` (eq. 11).
+      ``(grad, rate)``, both ``[N, 2, *B]``: ``Δξ̂_i`` and ``dΔξ̂_i/dt = ∇²P (v_i - w_i)`` (eq. 11).
     """
-    grad_fn = jax.grad(lambda x_, z_: potential(shapes, region, x_, z_))
+    grad_fn = jax.grad(lambda x_, z_: jnp.sum(potential(shapes, region, x_, z_)))
     return jax.jvp(grad_fn, (x, z), (v, w))
 
 
 def reference_position(kind: str, ref: ReferenceParams, t) -> jax.Array:
-    """``x_0(t)``, ``[2]``."""
+    """``x_0(t)``, ``[2, *B]`` (``t``: ``[]`` or ``[*B]``)."""
     if kind == "sine":
-        return jnp.stack([ref.speed * t, ref.amplitude * jnp.sin(ref.omega * t)]) + ref.offset
+        return jnp.stack([ref.speed * t + 0.0 * ref.amplitude, ref.amplitude * jnp.sin(ref.omega * t)]) + ref.offset
     if kind == "static":
         return ref.offset + 0.0 * t
     raise ValueError(f"unknown reference kind {kind!r}; expected one of {REFERENCES}")

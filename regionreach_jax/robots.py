@@ -3,7 +3,10 @@
 ``M_i(x) ẍ + C_i(x, ẋ) ẋ + D_i(x) ẋ + g_i(x) = τ_i``, each term linear in the parameter
 vector ``θ_i``. A model is written once as ``M, C, D, g`` in terms of ``θ``; the regressor
 ``Y(x, ẋ, y', y)`` with ``M y' + C y + D y + g = Y θ`` is the Jacobian of that left side with
-respect to ``θ`` (``jax.jacfwd``, exact because the left side is linear in ``θ``).
+respect to ``θ``. Because the left side is linear in ``θ``, the controller never forms ``Y``:
+``Y θ̂`` is the left side evaluated at ``θ̂`` and ``Y^T s`` is its reverse-mode derivative
+(``jax.vjp``) with cotangent ``s``. :func:`regressor` forms ``Y`` itself (forward mode,
+one ``jax.jvp`` per basis direction of ``θ``, which is what ``jax.jacfwd`` does).
 
 Models:
 
@@ -13,72 +16,65 @@ Models:
   ``M22 = a2``, ``b = a3 sin x_y - a4 cos x_y``,
   ``C = [[-b ẋ_y, -b (ẋ_x + ẋ_y)], [b ẋ_x, 0]]``, ``D = 0``, ``g = 0``.
 * ``double_integrator``: ``M = m I``, ``C = D = g = 0``, ``θ = (m,)``.
+
+Layout: arrays are robot-major with the component (or parameter) index on axis 1 —
+``x: [N, 2, *B]``, ``θ: [N, P, *B]`` — and any trailing axes ``*B`` are ensemble members
+(empty for a single run). Model functions see lists of component arrays ``[N, *B]``, so all
+arithmetic is elementwise and vectorises along the members (see ``sweep.py``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 
 class RobotModel(NamedTuple):
-    """A Lagrangian model; every function takes one robot's ``[2]`` vectors and ``θ``."""
+    """A Lagrangian model. ``q``, ``dq`` and ``theta`` are lists of component arrays; matrices
+    are nested 2 x 2 lists and vectors lists of two arrays (``0.0`` for a structural zero)."""
 
     name: str
     num_params: int
     default_theta: tuple[float, ...]
-    mass_matrix: Callable  # (x, theta) -> [2, 2]
-    coriolis: Callable  # (x, v, theta) -> [2, 2]
-    damping: Callable  # (x, theta) -> [2, 2]
-    gravity: Callable  # (x, theta) -> [2]
+    mass_matrix: Callable  # (q, theta) -> [[m11, m12], [m21, m22]]
+    coriolis: Callable  # (q, dq, theta) -> 2 x 2
+    damping: Callable  # (q, theta) -> 2 x 2
+    gravity: Callable  # (q, theta) -> [g1, g2]
 
 
-def _two_link_mass(x, theta):
+def _two_link_mass(q, theta):
     a1, a2, a3, a4 = theta
-    c, s = jnp.cos(x[1]), jnp.sin(x[1])
+    c, s = jnp.cos(q[1]), jnp.sin(q[1])
     m12 = a2 + a3 * c + a4 * s
-    return jnp.array([[a1 + 2 * a3 * c + 2 * a4 * s, m12], [m12, a2 + 0 * c]])
+    return [[a1 + 2 * a3 * c + 2 * a4 * s, m12], [m12, a2]]
 
 
-def _two_link_coriolis(x, v, theta):
+def _two_link_coriolis(q, dq, theta):
     _, _, a3, a4 = theta
-    b = a3 * jnp.sin(x[1]) - a4 * jnp.cos(x[1])
-    return jnp.array([[-b * v[1], -b * (v[0] + v[1])], [b * v[0], 0 * b]])
+    b = a3 * jnp.sin(q[1]) - a4 * jnp.cos(q[1])
+    return [[-b * dq[1], -b * (dq[0] + dq[1])], [b * dq[0], 0.0]]
 
 
-def _zero_matrix(x, theta):
-    return jnp.zeros((2, 2), dtype=x.dtype) * theta[0]
+def _zero_matrix(*_):
+    return [[0.0, 0.0], [0.0, 0.0]]
 
 
-def _zero_vector(x, theta):
-    return jnp.zeros(2, dtype=x.dtype) * theta[0]
+def _zero_vector(*_):
+    return [0.0, 0.0]
 
 
-def _double_integrator_mass(x, theta):
-    return theta[0] * jnp.eye(2, dtype=x.dtype)
+def _double_integrator_mass(q, theta):
+    return [[theta[0], 0.0], [0.0, theta[0]]]
 
 
 MODELS = {
     "two_link": RobotModel(
-        "two_link",
-        4,
-        (7.0, 2.0, 2.0, 2.0),
-        _two_link_mass,
-        _two_link_coriolis,
-        _zero_matrix,
-        _zero_vector,
+        "two_link", 4, (7.0, 2.0, 2.0, 2.0), _two_link_mass, _two_link_coriolis, _zero_matrix, _zero_vector
     ),
     "double_integrator": RobotModel(
-        "double_integrator",
-        1,
-        (1.0,),
-        _double_integrator_mass,
-        lambda x, v, theta: _zero_matrix(x, theta),
-        _zero_matrix,
-        _zero_vector,
+        "double_integrator", 1, (1.0,), _double_integrator_mass, _zero_matrix, _zero_matrix, _zero_vector
     ),
 }
 
@@ -90,35 +86,62 @@ def get_model(name: str) -> RobotModel:
         raise ValueError(f"unknown robot model {name!r}; expected one of {sorted(MODELS)}") from None
 
 
+def components(array, count: int = 2) -> list:
+    """Split axis 1 (components or parameters) into a list of arrays."""
+    return [array[:, k] for k in range(count)]
+
+
+def _matvec(matrix, vector):
+    return [matrix[r][0] * vector[0] + matrix[r][1] * vector[1] for r in range(2)]
+
+
+def _left_side_components(model, theta, x, v, a, y):
+    q, dq = components(x), components(v)
+    th = components(theta, model.num_params)
+    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
+    friction = [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
+    inertia = _matvec(model.mass_matrix(q, th), components(a))
+    drag = _matvec(friction, components(y))
+    gravity = model.gravity(q, th)
+    return [inertia[r] + drag[r] + gravity[r] for r in range(2)]
+
+
 def left_side(model: RobotModel, theta, x, v, a, y) -> jax.Array:
-    """``M(x) a + C(x, v) y + D(x) y + g(x)`` for one robot, ``[2]``."""
-    return (
-        matvec(model.mass_matrix(x, theta), a)
-        + matvec(model.coriolis(x, v, theta) + model.damping(x, theta), y)
-        + model.gravity(x, theta)
-    )
+    """``M(x) a + C(x, v) y + D(x) y + g(x)`` for every robot, ``[N, 2, *B]`` (= ``Y θ``)."""
+    out = _left_side_components(model, theta, x, v, a, y)
+    return jnp.stack([jnp.broadcast_to(o, x[:, 0].shape) for o in out], axis=1)
 
 
-def matvec(matrix, vector):
-    """``matrix @ vector`` as a multiply-and-sum: on CPU, tiny ``dot`` kernels cost more
-    than the arithmetic, while elementwise work fuses with its neighbours."""
-    return jnp.sum(matrix * vector, axis=-1)
+def regressor_transpose_times(model: RobotModel, theta, x, v, a, y, s) -> jax.Array:
+    """``Y(x, v, a, y)^T s`` per robot, ``[N, P, *B]``: the vjp of the left side in ``θ``."""
+    _, pullback = jax.vjp(lambda th: left_side(model, th, x, v, a, y), theta)
+    return pullback(s)[0]
 
 
 def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
-    """``Y(x, v, a, y)``, ``[2, num_params]``, with ``Y θ = left_side(θ, x, v, a, y)``."""
-    theta = jnp.zeros(model.num_params, dtype=x.dtype)  # Y does not depend on θ
-    return jax.jacfwd(left_side, argnums=1)(model, theta, x, v, a, y)
+    """``Y(x, v, a, y)``, ``[N, 2, P, *B]``, with ``Y θ = left_side(θ, x, v, a, y)``."""
+    shape = (x.shape[0], model.num_params) + x.shape[2:]
+    theta = jnp.zeros(shape, x.dtype)  # Y does not depend on θ
+    basis = jnp.eye(model.num_params, dtype=x.dtype).reshape((1, model.num_params, model.num_params) + (1,) * (x.ndim - 2))
+
+    def column(k):
+        tangent = jnp.broadcast_to(basis[:, k], shape)
+        return jax.jvp(lambda th: left_side(model, th, x, v, a, y), (theta,), (tangent,))[1]
+
+    return jnp.stack([column(k) for k in range(model.num_params)], axis=2)
 
 
 def acceleration(model: RobotModel, theta, x, v, tau) -> jax.Array:
-    """``ẍ = M^{-1} (τ - C v - D v - g)`` for one robot, with the TRUE ``θ``."""
-    rhs = tau - matvec(model.coriolis(x, v, theta) + model.damping(x, theta), v) - model.gravity(x, theta)
-    return solve_2x2(model.mass_matrix(x, theta), rhs)
-
-
-def solve_2x2(matrix, rhs):
-    """Closed-form ``matrix^{-1} rhs`` (cheaper than a LAPACK call per robot on CPU)."""
-    (m11, m12), (m21, m22) = matrix
-    det = m11 * m22 - m12 * m21
-    return jnp.stack([m22 * rhs[0] - m12 * rhs[1], m11 * rhs[1] - m21 * rhs[0]]) / det
+    """``ẍ = M^{-1} (τ - C v - D v - g)`` per robot, with the TRUE ``θ``; ``[N, 2, *B]``."""
+    q, dq = components(x), components(v)
+    th = components(theta, model.num_params)
+    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
+    friction = [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
+    drag = _matvec(friction, dq)
+    gravity = model.gravity(q, th)
+    t = components(tau)
+    rhs = [t[r] - drag[r] - gravity[r] for r in range(2)]
+    (m11, m12), (m21, m22) = model.mass_matrix(q, th)
+    det = m11 * m22 - m12 * m21  # closed-form 2 x 2 solve: cheaper than LAPACK per robot
+    out = [(m22 * rhs[0] - m12 * rhs[1]) / det, (m11 * rhs[1] - m21 * rhs[0]) / det]
+    return jnp.stack([jnp.broadcast_to(o, x[:, 0].shape) for o in out], axis=1)

@@ -230,65 +230,85 @@ def member_scenario(spec: SweepSpec, index: int) -> Scenario:
 
 
 def member_params(spec: SweepSpec, indices, dtype) -> Params:
-    """Stacked ``Params`` of the given members, ``[len(indices), ...]`` on every leaf."""
+    """Stacked ``Params`` of the given members, laid out member-minor: every float leaf gets
+    a trailing member axis ``[..., B]``; the graph's structure (``senders``, ``receivers``)
+    is shared and must be the same for every member."""
     cfg = spec.base.config()
     stacked = []
     for i in indices:
         scenario = member_scenario(spec, i)
         if scenario.config() != cfg:
-            raise ValueError(
-                f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})"
-            )
+            raise ValueError(f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})")
         stacked.append(scenario.params(dtype))
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
+    return stack_members(stacked)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "blocks"))
-def _run_chunk_segment(params: Params, carry, *, cfg: Config, blocks: int):
-    """``blocks`` blocks of every member; skipped when every member has stopped."""
-    block = jax.vmap(integrate.make_block(cfg), in_axes=(0, 0))
+def stack_members(members: list[Params]) -> Params:
+    """Stack single-run ``Params`` into one member-minor ensemble (``[..., B]`` float leaves)."""
 
-    def body(c, _):
-        mon = c.monitors
-        stopped = (mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps)
-        return jax.lax.cond(jnp.all(stopped), lambda x: x, lambda x: block(params, x), c), None
+    def stack(*leaves):
+        if jnp.issubdtype(leaves[0].dtype, jnp.integer):
+            if any(not np.array_equal(leaf, leaves[0]) for leaf in leaves[1:]):
+                raise ValueError("members must share the communication graph's edges (only weights may vary)")
+            return leaves[0]
+        return jnp.stack(leaves, axis=-1)
 
-    return jax.lax.scan(body, carry, None, length=blocks)[0]
-
-
-@functools.partial(jax.jit, static_argnames="cfg")
-def _init_chunk(params: Params, *, cfg: Config):
-    return jax.vmap(lambda p: integrate.init_carry(cfg, p))(params)
+    return jax.tree.map(stack, *members)
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
-def _summarize_chunk(params: Params, carry, *, cfg: Config):
-    return jax.vmap(lambda p, c: metrics.summarize(cfg, p, c))(params, carry)
+def _member_sharding(params: Params):
+    """Shard every float leaf along its trailing member axis over the local devices."""
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+
+    def place(leaf):
+        if jnp.issubdtype(leaf.dtype, jnp.integer):
+            spec = jax.sharding.PartitionSpec()
+        else:
+            spec = jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
+        return jax.device_put(leaf, jax.sharding.NamedSharding(mesh, spec))
+
+    return jax.tree.map(place, params)
 
 
 def run_members(cfg: Config, params: Params, *, segments: int = 10) -> dict:
-    """Run a stacked batch of members to the end (or until all stopped); batched metrics."""
-    devices = jax.local_devices()
-    batch = jax.tree.leaves(params)[0].shape[0]
-    if len(devices) > 1 and batch % len(devices) == 0:
-        mesh = jax.sharding.Mesh(np.array(devices), ("members",))
-        sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("members"))
-        params = jax.device_put(params, sharding)
+    """Run a member-minor ensemble to the end (or until every member stopped).
+
+    The physics is written for trailing ensemble axes, so this is the single-run code with
+    wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Stopped members
+    are frozen; the host stops stepping once all have stopped.
+
+    Returns:
+      metrics with a trailing member axis.
+    """
+    batch = jax.tree.leaves(params)[-1].shape[-1]
+    if len(jax.local_devices()) > 1 and batch % len(jax.local_devices()) == 0:
+        params = _member_sharding(params)
     carry = _init_chunk(params, cfg=cfg)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
-        carry = _run_chunk_segment(params, carry, cfg=cfg, blocks=blocks)
+        carry, _ = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks, save=False)
         mon = carry.monitors
         if bool(jnp.all((mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps))):
             break
     return jax.tree.map(np.asarray, _summarize_chunk(params, carry, cfg=cfg))
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
+def _init_chunk(params: Params, *, cfg: Config):
+    return integrate.init_carry(cfg, params)
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def _summarize_chunk(params: Params, carry, *, cfg: Config):
+    return metrics.summarize(cfg, params, carry)
+
+
 def metric_rows(batched: dict, dt: float) -> list[dict]:
-    """One JSON-ready metrics dict per member."""
-    batch = len(batched["status"])
-    return [metrics.to_python({k: v[i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
+    """One JSON-ready metrics dict per member (the member axis is the last)."""
+    batch = batched["status"].shape[-1]
+    return [metrics.to_python({k: v[..., i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
 
 
 def default_chunk_size(num_members: int, num_robots: int, num_devices: int) -> int:

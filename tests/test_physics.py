@@ -73,7 +73,7 @@ def test_attraction_gradient_and_rate_equal_hand_formulas(x1, x2, z1, z2, v1, v2
         l=jnp.array([0.1, 0.7]),
     )
     x, z, v, w = (jnp.array(p) for p in ((x1, x2), (z1, z2), (v1, v2), (w1, w2)))
-    grad, rate = regions.attraction(shapes, region, x, z, v, w)
+    grad, rate = (a[0] for a in regions.attraction(shapes, region, x[None], z[None], v[None], w[None]))
     g, H = hand_potential_grad_hess(
         *(np.asarray(a) for a in (x, z, region.offset, region.size)), shapes, np.asarray(region.l)
     )
@@ -85,7 +85,7 @@ def test_indicator_is_zero_on_the_boundary():
     """[C8]: exactly on f = 0 the Hessian term 1{f > 0} ∇f ∇f^T vanishes."""
     region = regions.RegionParams(size=jnp.array([[1.0, 1.0]]), offset=jnp.zeros((1, 2)), l=jnp.array([1.0]))
     _, rate = regions.attraction(
-        ("circle",), region, jnp.array([1.0, 0.0]), jnp.zeros(2), jnp.array([1.0, 0.0]), jnp.zeros(2)
+        ("circle",), region, jnp.array([[1.0, 0.0]]), jnp.zeros((1, 2)), jnp.array([[1.0, 0.0]]), jnp.zeros((1, 2))
     )
     np.testing.assert_array_equal(rate, 0.0)
 

@@ -13,8 +13,15 @@ vec2 = st.tuples(finite, finite).map(lambda t: jnp.array(t, dtype=jnp.float64))
 theta4 = st.tuples(*[st.floats(-10, 10, allow_nan=False)] * 4).map(lambda t: jnp.array(t, dtype=jnp.float64))
 
 TWO_LINK = robots.get_model("two_link")
-regressor = jax.jit(lambda x, v, a, y: robots.regressor(TWO_LINK, x, v, a, y))
-left_side = jax.jit(lambda th, x, v, a, y: robots.left_side(TWO_LINK, th, x, v, a, y))
+# One robot: the package works on [N, 2] arrays, so add and drop the robot axis.
+regressor = jax.jit(lambda x, v, a, y: robots.regressor(TWO_LINK, x[None], v[None], a[None], y[None])[0])
+left_side = jax.jit(lambda th, x, v, a, y: robots.left_side(TWO_LINK, th[None], x[None], v[None], a[None], y[None])[0])
+y_transpose = jax.jit(
+    lambda th, x, v, a, y, s: robots.regressor_transpose_times(
+        TWO_LINK, th[None], x[None], v[None], a[None], y[None], s[None]
+    )[0]
+)
+acceleration = jax.jit(lambda th, x, v, tau: robots.acceleration(TWO_LINK, th[None], x[None], v[None], tau[None])[0])
 
 
 def hand_regressor(x, v, a, y):
@@ -42,12 +49,15 @@ def test_autodiff_regressor_equals_hand_derived(x, v, a, y):
 @given(theta4, vec2, vec2, vec2, vec2)
 def test_regressor_times_theta_is_left_side(theta, x, v, a, y):
     np.testing.assert_allclose(regressor(x, v, a, y) @ theta, left_side(theta, x, v, a, y), atol=1e-10)
+    # What the controller uses instead of forming Y: Y^T s as a vjp of the left side.
+    s = v - 2.0 * a
+    np.testing.assert_allclose(y_transpose(theta, x, v, a, y, s), regressor(x, v, a, y).T @ s, atol=1e-10)
 
 
 @settings(max_examples=50, deadline=None)
 @given(vec2)
 def test_mass_matrix_symmetric_positive_definite(x):
-    M = np.asarray(TWO_LINK.mass_matrix(x, jnp.array([7.0, 2.0, 2.0, 2.0])))
+    M = np.array(TWO_LINK.mass_matrix([x[0], x[1]], [7.0, 2.0, 2.0, 2.0]), dtype=float)
     np.testing.assert_allclose(M, M.T)
     assert np.all(np.linalg.eigvalsh(M) > 0)
     # det M = 6 - 4 sin(2 x_y) >= 2 (MODEL.md)
@@ -58,12 +68,12 @@ def test_mass_matrix_symmetric_positive_definite(x):
 @given(vec2, vec2, vec2)
 def test_acceleration_inverts_the_dynamics(x, v, tau):
     theta = jnp.array([7.0, 2.0, 2.0, 2.0])
-    acc = robots.acceleration(TWO_LINK, theta, x, v, tau)
-    np.testing.assert_allclose(robots.left_side(TWO_LINK, theta, x, v, acc, v), tau, atol=1e-10)
+    acc = acceleration(theta, x, v, tau)
+    np.testing.assert_allclose(left_side(theta, x, v, acc, v), tau, atol=1e-10)
 
 
 def test_double_integrator():
     model = robots.get_model("double_integrator")
-    x, v, a = jnp.array([1.0, 2.0]), jnp.array([0.5, -1.0]), jnp.array([3.0, 4.0])
-    np.testing.assert_allclose(robots.regressor(model, x, v, a, v), [[3.0], [4.0]])
-    np.testing.assert_allclose(robots.acceleration(model, jnp.array([2.0]), x, v, a), a / 2)
+    x, v, a = jnp.array([[1.0, 2.0]]), jnp.array([[0.5, -1.0]]), jnp.array([[3.0, 4.0]])
+    np.testing.assert_allclose(robots.regressor(model, x, v, a, v), [[[3.0], [4.0]]])
+    np.testing.assert_allclose(robots.acceleration(model, jnp.array([[2.0]]), x, v, a), a / 2)
