@@ -1,4 +1,4 @@
-"""Sweep throughput: member-steps per second of the vmapped ensemble, side by side with a
+"""Sweep throughput: member-steps per second of the batched ensemble, side by side with a
 Python loop of jitted single rollouts and with the NumPy implementation.
 
 Members are the paper preset with K_11 spread over [2.9, 3.1], 1,000 RK4 steps each (the
@@ -6,6 +6,9 @@ preset escapes near t = 1.0 s, so the horizon is cut at 0.9 s to keep every memb
 running: stopped members would make the ensemble look faster than it is).
 
     python benchmarks/sweep_throughput.py [--batches 1 64 1024 4096] [--f32] [--json PATH]
+
+"vmap" in the table is the batched ensemble: members laid out member-minor (the physics is
+written for trailing member axes), sharded over the host devices.
 
 Run it as a fresh process: the host-device count (one per core, as the CLI sets it) must
 be fixed before JAX starts.
@@ -66,16 +69,17 @@ def main(argv=None) -> dict:
         )
         params = sweep.member_params(spec, range(B), dtype)
         t0 = time.perf_counter()
-        jax.block_until_ready(sweep.run_members(cfg, params))  # compiles
-        compile_s = time.perf_counter() - t0
+        jax.block_until_ready(sweep.run_members(cfg, params))  # compiles, then runs
+        first_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         batched = sweep.run_members(cfg, params)
         vmap_s = time.perf_counter() - t0
+        compile_s = first_s - vmap_s
         assert bool(batched["completed"].all()), "every benchmark member must run the whole horizon"
         vmap_rate = B * cfg.num_steps / vmap_s
         loop_rate = None
         if B in args.loop_batches:
-            singles = [jax.tree.map(lambda a, i=i: a[i], params) for i in range(B)]
+            singles = [sweep.select_member(params, i) for i in range(B)]
             jax.block_until_ready(single(singles[0]))
             t0 = time.perf_counter()
             for p in singles:

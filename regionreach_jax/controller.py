@@ -33,6 +33,35 @@ from . import collision, regions, robots
 from .graph import Graph, neighbor_sum
 
 RHO_MODES = ("neighbors", "with_region")
+COUPLINGS = ("paper", "floored", "none")
+GAIN_LAWS = ("paper", "frozen", "projection", "sigma")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Modifications:
+    """Numbers of the optional modifications (README "Modifications"); all ``[]`` (or ``[*B]``).
+
+    With their defaults (and ``coupling = gain_law = "paper"`` in the config) every one is
+    off and the closed loop is the paper's, bit for bit.
+
+    Attributes:
+      estimator_kappa: ``κ >= 0``, position feedback ``-κ e_i`` in ``ẇ_i``.
+      rho_min: floor of ``ρ_i`` in the estimator's collision coupling (``coupling = "floored"``).
+      gain_min, gain_max, projection_width: the smooth projection of ``α_i, β_i``.
+      sigma: leakage rate of the σ-modification towards ``α(0), β(0)``.
+      region_margin: the controller aims at the region shrunk by this margin.
+      repulsion_range: ``R_c`` used by the controller's repulsion (0: the sensing radius ``R``).
+    """
+
+    estimator_kappa: jax.Array
+    rho_min: jax.Array
+    gain_min: jax.Array
+    gain_max: jax.Array
+    projection_width: jax.Array
+    sigma: jax.Array
+    region_margin: jax.Array
+    repulsion_range: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -95,6 +124,7 @@ class Params:
       graph: edge weights ``a_ij`` and pinning weights ``a_i0``.
       init: initial conditions.
       divergence_threshold: ``[]``; any ``|state entry|`` above it counts as diverged.
+      mods: numbers of the optional modifications (all off by default).
     """
 
     theta: jax.Array
@@ -111,6 +141,7 @@ class Params:
     graph: Graph
     init: InitialConditions
     divergence_threshold: jax.Array
+    mods: Modifications
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +154,9 @@ class Config:
       shapes: region constraint shapes, one per ``l_k``.
       reference: ``"sine"`` or ``"static"``.
       rho_mode: [C2] ``"neighbors"`` (paper) or ``"with_region"``.
+      coupling: the estimator's collision coupling, ``"paper"`` (``(1/ρ_i) Δω_i``),
+        ``"floored"`` (``ρ_i`` floored at ``rho_min``) or ``"none"``.
+      gain_law: ``"paper"`` (eqs. 17-18), ``"frozen"``, ``"projection"`` or ``"sigma"``.
       dt: RK4 step.   num_steps: steps to ``t_final``.   save_every: steps between saves.
     """
 
@@ -131,6 +165,8 @@ class Config:
     shapes: tuple[str, ...] = ("circle",)
     reference: str = "sine"
     rho_mode: str = "neighbors"
+    coupling: str = "paper"
+    gain_law: str = "paper"
     dt: float = 1e-3
     num_steps: int = 30_000
     save_every: int = 10
@@ -189,6 +225,27 @@ def _col(a):
     return jnp.expand_dims(a, 1)
 
 
+def _gain_law(cfg: Config, mods: Modifications, gain, gain0, rate):
+    """The adaptive-gain safeguard applied to the paper's rate ``rate`` of ``gain``.
+
+    * ``paper``: ``rate`` (eqs. 17-18).
+    * ``frozen``: 0 (the gains stay at ``α(0)``, ``β(0)``).
+    * ``projection``: ``rate`` scaled by ``clip((g_max - g)/w, 0, 1)`` when it points up and by
+      ``clip((g - g_min)/w, 0, 1)`` when it points down: a Lipschitz projection that keeps
+      ``g`` in ``[g_min, g_max]`` (Ioannou & Sun, Robust Adaptive Control, sec. 8.5).
+    * ``sigma``: ``rate - σ (g - g(0))``, σ-modification leakage (Ioannou & Kokotovic 1983).
+    """
+    if cfg.gain_law == "paper":
+        return rate
+    if cfg.gain_law == "frozen":
+        return 0.0 * rate
+    if cfg.gain_law == "sigma":
+        return rate - mods.sigma * (gain - gain0)
+    room_up = jnp.clip((mods.gain_max - gain) / mods.projection_width, 0.0, 1.0)
+    room_down = jnp.clip((gain - mods.gain_min) / mods.projection_width, 0.0, 1.0)
+    return rate * jnp.where(rate > 0, room_up, room_down)
+
+
 def closed_loop(cfg: Config):
     """The closed-loop vector field for a configuration.
 
@@ -203,6 +260,8 @@ def closed_loop(cfg: Config):
     model = cfg.model
     if cfg.rho_mode not in RHO_MODES:
         raise ValueError(f"unknown rho_mode {cfg.rho_mode!r}; expected one of {RHO_MODES}")
+    if cfg.coupling not in COUPLINGS or cfg.gain_law not in GAIN_LAWS:
+        raise ValueError(f"coupling must be one of {COUPLINGS} and gain_law one of {GAIN_LAWS}")
 
     def vector_field(t, state: State, params: Params):
         x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
@@ -215,18 +274,28 @@ def closed_loop(cfg: Config):
         if cfg.rho_mode == "with_region":
             I_dot = I_dot + pin * _safe_norm(state.w - xd0)
 
-        d_omega = collision.all_pairs_forces(state.x, params.r, params.R)
-        d_xi, d_xi_rate = regions.attraction(cfg.shapes, params.region, state.x, state.z, state.v, state.w)
+        mods = params.mods
+        # Controller margins (metrics always use the true region, r and R).
+        repulsion = jnp.where(mods.repulsion_range > 0, mods.repulsion_range, params.R)
+        aimed = dataclasses.replace(params.region, size=params.region.size - mods.region_margin)
+        d_omega = collision.all_pairs_forces(state.x, params.r, repulsion)
+        d_xi, d_xi_rate = regions.attraction(cfg.shapes, aimed, state.x, state.z, state.v, state.w)
 
         # [C8]: (1/ρ) Δω is 0 wherever Δω is 0, so an overflowing exp(η I) cannot make 0 * inf.
         coupled = jnp.any(d_omega != 0, axis=1)
         inv_rho = jnp.exp(params.eta * jnp.where(coupled, state.I, 0.0))
         rho = jnp.exp(-params.eta * state.I)
-        w_dot = -params.gamma * u - _col(inv_rho) * d_omega
+        if cfg.coupling == "floored":
+            inv_rho = jnp.minimum(inv_rho, 1.0 / mods.rho_min)
+        coupling = 0.0 if cfg.coupling == "none" else _col(inv_rho) * d_omega
+        # κ = 0 subtracts an exact zero: the paper's ẇ bit for bit.
+        w_dot = -params.gamma * u - coupling - mods.estimator_kappa * e
 
         alpha, beta = state.alpha, state.beta
-        alpha_dot = -alpha * _dot(e, d_omega + d_xi + (state.v - state.w))
-        beta_dot = -beta * _dot(d_omega + e, d_xi)
+        alpha_dot = _gain_law(
+            cfg, mods, alpha, params.alpha0, -alpha * _dot(e, d_omega + d_xi + (state.v - state.w))
+        )
+        beta_dot = _gain_law(cfg, mods, beta, params.beta0, -beta * _dot(d_omega + e, d_xi))
 
         v_r = state.w - _col(alpha) * e - _col(beta) * d_xi
         a_r = w_dot - _col(alpha) * u - _col(alpha_dot) * e - _col(beta) * d_xi_rate - _col(beta_dot) * d_xi

@@ -105,7 +105,10 @@ def attraction(shapes, region: RegionParams, x, z, v, w):
 def reference_position(kind: str, ref: ReferenceParams, t) -> jax.Array:
     """``x_0(t)``, ``[2, *B]`` (``t``: ``[]`` or ``[*B]``)."""
     if kind == "sine":
-        return jnp.stack([ref.speed * t + 0.0 * ref.amplitude, ref.amplitude * jnp.sin(ref.omega * t)]) + ref.offset
+        return (
+            jnp.stack([ref.speed * t + 0.0 * ref.amplitude, ref.amplitude * jnp.sin(ref.omega * t)])
+            + ref.offset
+        )
     if kind == "static":
         return ref.offset + 0.0 * t
     raise ValueError(f"unknown reference kind {kind!r}; expected one of {REFERENCES}")

@@ -122,7 +122,9 @@ def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
     """``Y(x, v, a, y)``, ``[N, 2, P, *B]``, with ``Y θ = left_side(θ, x, v, a, y)``."""
     shape = (x.shape[0], model.num_params) + x.shape[2:]
     theta = jnp.zeros(shape, x.dtype)  # Y does not depend on θ
-    basis = jnp.eye(model.num_params, dtype=x.dtype).reshape((1, model.num_params, model.num_params) + (1,) * (x.ndim - 2))
+    basis = jnp.eye(model.num_params, dtype=x.dtype).reshape(
+        (1, model.num_params, model.num_params) + (1,) * (x.ndim - 2)
+    )
 
     def column(k):
         tangent = jnp.broadcast_to(basis[:, k], shape)

@@ -26,7 +26,7 @@ import tomli_w
 
 from . import graph as graph_lib
 from . import regions, robots
-from .controller import RHO_MODES, Config, InitialConditions, Params
+from .controller import COUPLINGS, GAIN_LAWS, RHO_MODES, Config, InitialConditions, Modifications, Params
 
 PAPER_X0 = [
     [-1.0, 1.0],
@@ -43,19 +43,16 @@ PAPER_V0 = [[0.0, -2.0], [0.0, 2.0], [0.0, -2.0], [0.0, 2.0]] * 2
 
 GRAPH_KINDS = ("ring", "path", "complete", "star", "edges")
 
-_TOP_KEYS = {
-    "name",
-    "t_final",
-    "dt",
-    "save_every",
-    "robots",
-    "graph",
-    "estimator",
-    "region",
-    "gains",
-    "collision",
-    "options",
-}
+MODIFICATION_NUMBERS = (
+    "estimator_kappa",
+    "rho_min",
+    "gain_min",
+    "gain_max",
+    "projection_width",
+    "sigma",
+    "region_margin",
+    "repulsion_range",
+)
 
 
 class _Table:
@@ -285,6 +282,37 @@ def resolve(data: dict) -> dict:
         "divergence_threshold": opt.number("divergence_threshold", 1e8, positive=True),
     }
     opt.finish()
+
+    mod = top.table("modifications")
+    mods = {
+        "estimator_kappa": mod.number("estimator_kappa", 0.0, nonnegative=True),
+        "coupling": mod.string("coupling", "paper", COUPLINGS),
+        "rho_min": mod.number("rho_min", 1e-3, positive=True),
+        "gain_law": mod.string("gain_law", "paper", GAIN_LAWS),
+        "gain_min": mod.number("gain_min", 0.1, positive=True),
+        "gain_max": mod.number("gain_max", 10.0, positive=True),
+        "projection_width": mod.number("projection_width", 0.1, positive=True),
+        "sigma": mod.number("sigma", 0.1, nonnegative=True),
+        "region_margin": mod.number("region_margin", 0.0, nonnegative=True),
+        "repulsion_range": mod.number("repulsion_range", 0.0, nonnegative=True),
+    }
+    mod.finish()
+    if mods["rho_min"] > 1:
+        raise ValueError(
+            f"modifications.rho_min: a floor of rho = exp(-eta I) must be <= 1, got {mods['rho_min']}"
+        )
+    if mods["gain_max"] <= mods["gain_min"]:
+        raise ValueError("modifications.gain_max: must exceed modifications.gain_min")
+    if 0 < mods["repulsion_range"] < R:
+        raise ValueError(
+            f"modifications.repulsion_range: R_c = {mods['repulsion_range']} must be >= collision.R = {R} (or 0: use R)"
+        )
+    smallest = min(min(c["axes"]) if c["shape"] == "ellipse" else c["radius"] for c in constraints)
+    if mods["region_margin"] >= smallest:
+        raise ValueError(
+            f"modifications.region_margin: {mods['region_margin']} must be below the region's smallest size {smallest}"
+        )
+    out["modifications"] = mods
     top.finish()
 
     _check_initial_separation(np.asarray(x0), r)
@@ -351,6 +379,8 @@ class Scenario:
             shapes=tuple(c["shape"] for c in constraints),
             reference=d["region"]["reference"]["kind"],
             rho_mode=d["options"]["rho_mode"],
+            coupling=d["modifications"]["coupling"],
+            gain_law=d["modifications"]["gain_law"],
             dt=d["dt"],
             num_steps=int(round(d["t_final"] / d["dt"])),
             save_every=d["save_every"],
@@ -393,6 +423,7 @@ class Scenario:
                 w0=_per_robot(d["estimator"]["w0"], n, dtype),
             ),
             divergence_threshold=arr(d["options"]["divergence_threshold"]),
+            mods=Modifications(**{k: arr(d["modifications"][k]) for k in MODIFICATION_NUMBERS}),
         )
 
     def to_toml(self) -> str:

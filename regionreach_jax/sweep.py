@@ -238,7 +238,9 @@ def member_params(spec: SweepSpec, indices, dtype) -> Params:
     for i in indices:
         scenario = member_scenario(spec, i)
         if scenario.config() != cfg:
-            raise ValueError(f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})")
+            raise ValueError(
+                f"member {i}: its axes change the static structure ({scenario.config()} vs {cfg})"
+            )
         stacked.append(scenario.params(dtype))
     return stack_members(stacked)
 
@@ -251,9 +253,17 @@ def stack_members(members: list[Params]) -> Params:
             if any(not np.array_equal(leaf, leaves[0]) for leaf in leaves[1:]):
                 raise ValueError("members must share the communication graph's edges (only weights may vary)")
             return leaves[0]
-        return jnp.stack(leaves, axis=-1)
+        # Stack on the host: a jitted stack of thousands of operands takes minutes to compile.
+        return jnp.asarray(np.stack([np.asarray(leaf) for leaf in leaves], axis=-1), dtype=leaves[0].dtype)
 
     return jax.tree.map(stack, *members)
+
+
+def select_member(params: Params, index: int) -> Params:
+    """The single-run ``Params`` of member ``index`` of a member-minor ensemble."""
+    return jax.tree.map(
+        lambda leaf: leaf if jnp.issubdtype(leaf.dtype, jnp.integer) else leaf[..., index], params
+    )
 
 
 def _member_sharding(params: Params):

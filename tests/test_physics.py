@@ -85,7 +85,12 @@ def test_indicator_is_zero_on_the_boundary():
     """[C8]: exactly on f = 0 the Hessian term 1{f > 0} ∇f ∇f^T vanishes."""
     region = regions.RegionParams(size=jnp.array([[1.0, 1.0]]), offset=jnp.zeros((1, 2)), l=jnp.array([1.0]))
     _, rate = regions.attraction(
-        ("circle",), region, jnp.array([[1.0, 0.0]]), jnp.zeros((1, 2)), jnp.array([[1.0, 0.0]]), jnp.zeros((1, 2))
+        ("circle",),
+        region,
+        jnp.array([[1.0, 0.0]]),
+        jnp.zeros((1, 2)),
+        jnp.array([[1.0, 0.0]]),
+        jnp.zeros((1, 2)),
     )
     np.testing.assert_array_equal(rate, 0.0)
 

@@ -15,13 +15,17 @@ theta4 = st.tuples(*[st.floats(-10, 10, allow_nan=False)] * 4).map(lambda t: jnp
 TWO_LINK = robots.get_model("two_link")
 # One robot: the package works on [N, 2] arrays, so add and drop the robot axis.
 regressor = jax.jit(lambda x, v, a, y: robots.regressor(TWO_LINK, x[None], v[None], a[None], y[None])[0])
-left_side = jax.jit(lambda th, x, v, a, y: robots.left_side(TWO_LINK, th[None], x[None], v[None], a[None], y[None])[0])
+left_side = jax.jit(
+    lambda th, x, v, a, y: robots.left_side(TWO_LINK, th[None], x[None], v[None], a[None], y[None])[0]
+)
 y_transpose = jax.jit(
     lambda th, x, v, a, y, s: robots.regressor_transpose_times(
         TWO_LINK, th[None], x[None], v[None], a[None], y[None], s[None]
     )[0]
 )
-acceleration = jax.jit(lambda th, x, v, tau: robots.acceleration(TWO_LINK, th[None], x[None], v[None], tau[None])[0])
+acceleration = jax.jit(
+    lambda th, x, v, tau: robots.acceleration(TWO_LINK, th[None], x[None], v[None], tau[None])[0]
+)
 
 
 def hand_regressor(x, v, a, y):
