@@ -24,7 +24,6 @@ keeps no trajectory has the same metrics as a single run. Keys:
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 

@@ -25,7 +25,8 @@ arithmetic is elementwise and vectorises along the members (see ``sweep.py``).
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp

@@ -305,12 +305,14 @@ def resolve(data: dict) -> dict:
         raise ValueError("modifications.gain_max: must exceed modifications.gain_min")
     if 0 < mods["repulsion_range"] < R:
         raise ValueError(
-            f"modifications.repulsion_range: R_c = {mods['repulsion_range']} must be >= collision.R = {R} (or 0: use R)"
+            f"modifications.repulsion_range: R_c = {mods['repulsion_range']} must be >= "
+            f"collision.R = {R} (or 0: use R)"
         )
     smallest = min(min(c["axes"]) if c["shape"] == "ellipse" else c["radius"] for c in constraints)
     if mods["region_margin"] >= smallest:
         raise ValueError(
-            f"modifications.region_margin: {mods['region_margin']} must be below the region's smallest size {smallest}"
+            f"modifications.region_margin: {mods['region_margin']} must be below the region's "
+            f"smallest size {smallest}"
         )
     out["modifications"] = mods
     top.finish()
