@@ -160,7 +160,11 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
     for key in axes:  # validate each axis' values once through the scenario checks
         if key == IC_AXIS:
             continue
-        for value in {json.dumps(v) for v in axes[key]}:
+        values = axes[key]
+        if "." in key and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+            # Each scenario check on one number in a table is an interval: its extremes decide.
+            values = [min(values), max(values)]
+        for value in {json.dumps(v) for v in values}:
             try:
                 base.replace(**{key: json.loads(value)})
             except ValueError as err:
