@@ -5,8 +5,8 @@ vector ``θ_i``. A model is written once as ``M, C, D, g`` in terms of ``θ``; t
 ``Y(x, ẋ, y', y)`` with ``M y' + C y + D y + g = Y θ`` is the Jacobian of that left side with
 respect to ``θ``. Because the left side is linear in ``θ``, the controller never forms ``Y``:
 ``Y θ̂`` is the left side evaluated at ``θ̂`` and ``Y^T s`` is its reverse-mode derivative
-(``jax.vjp``) with cotangent ``s``. :func:`regressor` forms ``Y`` itself (forward mode,
-one ``jax.jvp`` per basis direction of ``θ``, which is what ``jax.jacfwd`` does).
+(``jax.vjp``) with cotangent ``s``. :func:`regressor` forms ``Y`` itself with ``jax.jacfwd``
+(the tests check it against a hand-derived regressor and the two uses above against it).
 
 Models:
 
@@ -120,18 +120,15 @@ def regressor_transpose_times(model: RobotModel, theta, x, v, a, y, s) -> jax.Ar
 
 
 def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
-    """``Y(x, v, a, y)``, ``[N, 2, P, *B]``, with ``Y θ = left_side(θ, x, v, a, y)``."""
-    shape = (x.shape[0], model.num_params) + x.shape[2:]
-    theta = jnp.zeros(shape, x.dtype)  # Y does not depend on θ
-    basis = jnp.eye(model.num_params, dtype=x.dtype).reshape(
-        (1, model.num_params, model.num_params) + (1,) * (x.ndim - 2)
-    )
+    """``Y(x, v, a, y)``, ``[N, 2, P]``, with ``Y θ = left_side(θ, x, v, a, y)``: per robot,
+    ``jax.jacfwd`` of the left side with respect to ``θ`` (arrays ``[N, 2]``, one run)."""
 
-    def column(k):
-        tangent = jnp.broadcast_to(basis[:, k], shape)
-        return jax.jvp(lambda th: left_side(model, th, x, v, a, y), (theta,), (tangent,))[1]
+    def one_robot(xi, vi, ai, yi):
+        theta = jnp.zeros((model.num_params,), xi.dtype)  # Y does not depend on θ
+        lhs = lambda th: left_side(model, th[None], xi[None], vi[None], ai[None], yi[None])[0]  # noqa: E731
+        return jax.jacfwd(lhs)(theta)
 
-    return jnp.stack([column(k) for k in range(model.num_params)], axis=2)
+    return jax.vmap(one_robot)(x, v, a, y)
 
 
 def acceleration(model: RobotModel, theta, x, v, tau) -> jax.Array:
