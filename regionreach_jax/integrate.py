@@ -267,6 +267,12 @@ def run_segment(params: Params, carry: Carry, *, cfg: Config, blocks: int, save:
     return make_segment(cfg, blocks, save=save)(params, carry)
 
 
+@functools.partial(jax.jit, static_argnames="cfg")
+def start(params: Params, *, cfg: Config) -> Carry:
+    """Jitted :func:`init_carry` (one run, or a member-minor ensemble)."""
+    return init_carry(cfg, params)
+
+
 def rollout(cfg: Config, params: Params, *, save: bool = True):
     """The whole run as one scan: ``(final_carry, rows)``; rows include ``t = 0`` first.
 

@@ -24,6 +24,9 @@ keeps no trajectory has the same metrics as a single run. Keys:
 
 from __future__ import annotations
 
+import functools
+
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -82,6 +85,12 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
         "event_fields": mon.event_fields,
         "event_values": mon.event_values,
     }
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def summarize_jit(params: Params, carry: Carry, *, cfg: Config) -> dict:
+    """Jitted :func:`summarize` (one run, or a member-minor ensemble)."""
+    return summarize(cfg, params, carry)
 
 
 def to_python(metrics: dict, dt: float | None = None) -> dict:

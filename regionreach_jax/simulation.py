@@ -81,16 +81,6 @@ class Result:
         return out
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
-def _init_carry(params: Params, *, cfg: Config):
-    return integrate.init_carry(cfg, params)
-
-
-@functools.partial(jax.jit, static_argnames="cfg")
-def _summarize(params: Params, carry, *, cfg: Config):
-    return metrics.summarize(cfg, params, carry)
-
-
 def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Result:
     """Run one scenario to ``t_final`` (or to its first event).
 
@@ -113,7 +103,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
     total_blocks = integrate.num_blocks(cfg)
     segments = min(_TARGET_SEGMENTS, total_blocks)
     blocks = -(-total_blocks // segments)
-    carry = _init_carry(params, cfg=cfg)
+    carry = integrate.start(params, cfg=cfg)
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry, cfg.dt))]
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
@@ -133,7 +123,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
     trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     keep = np.concatenate([[True], np.diff(trajectory["t"]) > 0])
     trajectory = {k: v[keep] for k, v in trajectory.items()}
-    result_metrics = metrics.to_python(_summarize(params, carry, cfg=cfg), dt=cfg.dt)
+    result_metrics = metrics.to_python(metrics.summarize_jit(params, carry, cfg=cfg), dt=cfg.dt)
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory)
 
 

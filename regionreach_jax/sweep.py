@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import hashlib
 import itertools
 import json
@@ -298,7 +297,7 @@ def run_members(cfg: Config, params: Params, *, segments: int = 10) -> dict:
     batch = jax.tree.leaves(params)[-1].shape[-1]
     if len(jax.local_devices()) > 1 and batch % len(jax.local_devices()) == 0:
         params = _member_sharding(params)
-    carry = _init_chunk(params, cfg=cfg)
+    carry = integrate.start(params, cfg=cfg)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
@@ -306,17 +305,7 @@ def run_members(cfg: Config, params: Params, *, segments: int = 10) -> dict:
         mon = carry.monitors
         if bool(jnp.all((mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps))):
             break
-    return jax.tree.map(np.asarray, _summarize_chunk(params, carry, cfg=cfg))
-
-
-@functools.partial(jax.jit, static_argnames="cfg")
-def _init_chunk(params: Params, *, cfg: Config):
-    return integrate.init_carry(cfg, params)
-
-
-@functools.partial(jax.jit, static_argnames="cfg")
-def _summarize_chunk(params: Params, carry, *, cfg: Config):
-    return metrics.summarize(cfg, params, carry)
+    return jax.tree.map(np.asarray, metrics.summarize_jit(params, carry, cfg=cfg))
 
 
 def metric_rows(batched: dict, dt: float) -> list[dict]:
