@@ -172,3 +172,50 @@ def test_cli_sweep_and_plot(tmp_path, capsys):
         cli.main(["plot-sweep", str(out), "--x", "gains.eta", "--y", "gains.K", "--metric", "min_distance"])
         == 2
     )
+
+
+def test_killed_sweep_resumes_without_losing_or_repeating(tmp_path):
+    """SIGKILL the CLI once its first chunk is on disk, rerun it: results.csv is byte for byte
+    the table of an uninterrupted run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    import tomli_w
+
+    sweep_file = tmp_path / "mixed.toml"
+    longer = {**BASE, "overrides": {"t_final": 3.0, "save_every": 10}}  # chunks take ~0.2 s
+    sweep_file.write_text(tomli_w.dumps({**longer, **MIXED}))
+
+    def command(out):
+        return [
+            sys.executable,
+            "-m",
+            "regionreach_jax.cli",
+            "sweep",
+            str(sweep_file),
+            "--out",
+            str(out),
+            "--chunk-size",
+            "2",
+            "--quiet",
+        ]
+
+    def finished_chunks(out):
+        return sorted((out / "chunks").glob("chunk_*.json")) if (out / "chunks").exists() else []
+
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(command(killed), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 300
+    while not finished_chunks(killed):
+        assert proc.poll() is None, proc.stderr.read().decode()
+        assert time.time() < deadline
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert 1 <= len(finished_chunks(killed)) < 3 and not (killed / "results.csv").exists()
+    subprocess.run(command(killed), check=True, capture_output=True, timeout=600)
+    whole = tmp_path / "whole"
+    subprocess.run(command(whole), check=True, capture_output=True, timeout=600)
+    assert (killed / "results.csv").read_bytes() == (whole / "results.csv").read_bytes()
