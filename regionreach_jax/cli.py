@@ -95,6 +95,12 @@ def cmd_plot_sweep(args) -> int:
     return 0
 
 
+def _add_run_options(command) -> None:
+    """Options shared by the commands that run simulations."""
+    command.add_argument("--f32", action="store_true", help="float32 (default float64)")
+    command.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="regionreach", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -104,16 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, help="output folder")
     sim.add_argument("--t-final", type=float, help="override t_final [s]")
     sim.add_argument("--dt", type=float, help="override the RK4 step")
-    sim.add_argument("--f32", action="store_true", help="float32 (default float64)")
-    sim.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_options(sim)
     sim.set_defaults(func=cmd_simulate)
     sw = sub.add_parser("sweep", help="run a batched sweep of scenarios (resumable)")
     sw.add_argument("file", help="sweep file (.toml)")
     sw.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
     sw.add_argument("--chunk-size", type=int, help="members per compiled batch (default: from memory)")
-    sw.add_argument("--f32", action="store_true", help="float32 (default float64)")
     sw.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
-    sw.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_run_options(sw)
     sw.set_defaults(func=cmd_sweep)
     ps = sub.add_parser("plot-sweep", help="heatmap (grid) or scatter (random) of a sweep's results")
     ps.add_argument("dir", help="a sweep's output folder")

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
-import itertools
-
+import jax
+import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from . import regions  # noqa: E402
+
 _MAX_PAIRS = 64  # beyond this, distances are drawn as the min / percentiles over pairs
 _MAX_PATHS = 40  # beyond this, a sample of paths over a density of final positions
+_MAX_DISTANCE_PAIRS = 5000  # beyond this, distances among a sample of _MAX_PATHS robots
 
 
 def _region_outline(constraint, center, num=200):
@@ -24,17 +27,19 @@ def _region_outline(constraint, center, num=200):
     return c[0] + a * np.cos(phi), c[1] + b * np.sin(phi)
 
 
-def _reference(scenario_data, t):
-    ref = scenario_data["region"]["reference"]
-    off = np.asarray(ref["offset"], float)
-    t = np.asarray(t, float)
-    if ref["kind"] == "static":
-        return np.broadcast_to(off, t.shape + (2,)), np.zeros(t.shape + (2,))
-    pos = np.stack([ref["speed"] * t, ref["amplitude"] * np.sin(ref["omega"] * t)], -1) + off
-    vel = np.stack(
-        [np.full_like(t, ref["speed"]), ref["amplitude"] * ref["omega"] * np.cos(ref["omega"] * t)], -1
-    )
-    return pos, vel
+def _reference(scenario, t):
+    """``x_0(t)`` and ``ẋ_0(t)`` at the saved times, ``[T, 2]`` each (the package's own formula)."""
+    ref = scenario.params(jnp.asarray(t).dtype).reference
+    x0, xd0, _ = jax.vmap(
+        lambda ti: regions.reference_state(scenario.data["region"]["reference"]["kind"], ref, ti)
+    )(jnp.asarray(t))
+    return np.asarray(x0), np.asarray(xd0)
+
+
+def _pairwise_distances(x):
+    """``[T, P]`` distances of every pair ``i < j`` (vectorised; plotting keeps N small)."""
+    i, j = np.triu_indices(x.shape[1], k=1)
+    return np.linalg.norm(x[:, i] - x[:, j], axis=-1)
 
 
 def _mark_event(ax, result):
@@ -64,7 +69,7 @@ def fig1(result, path=None, title=None):
         ax.plot(
             x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6
         )
-    centers, _ = _reference(data, np.linspace(t[0], t[-1], 5))
+    centers, _ = _reference(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
     for k, c in enumerate(centers):
         for con in constraints:
             ax.plot(*_region_outline(con, c), color="0.4", lw=1, ls="--" if k < len(centers) - 1 else "-")
@@ -76,12 +81,12 @@ def fig1(result, path=None, title=None):
         ax.legend(fontsize=7, loc="best")
 
     ax = axes[0, 1]
-    pairs = list(itertools.combinations(range(n), 2))
-    d = (
-        np.stack([np.linalg.norm(x[:, i] - x[:, j], axis=-1) for i, j in pairs], -1)
-        if pairs
-        else np.zeros((len(t), 0))
+    # Keep the figure's cost O(N) for big swarms: distances among a sample of robots.
+    sample = (
+        x if n * (n - 1) // 2 <= _MAX_DISTANCE_PAIRS else x[:, np.linspace(0, n - 1, _MAX_PATHS).astype(int)]
     )
+    d = _pairwise_distances(sample)
+    pairs = range(d.shape[1])
     if len(pairs) <= _MAX_PAIRS:
         ax.semilogy(t, d, lw=0.8)
     elif len(pairs):
@@ -98,7 +103,7 @@ def fig1(result, path=None, title=None):
     ax.set_xlabel("t [s]")
     _mark_event(ax, result)
 
-    _, vel = _reference(data, t)
+    _, vel = _reference(result.scenario, t)
     for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
         for i in paths:
             ax.plot(t, v[:, i, dim], color=colors[i], lw=0.8)

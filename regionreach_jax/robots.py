@@ -96,11 +96,16 @@ def _matvec(matrix, vector):
     return [matrix[r][0] * vector[0] + matrix[r][1] * vector[1] for r in range(2)]
 
 
+def _velocity_matrix(model, q, dq, th):
+    """``C(q, dq) + D(q)`` as a nested 2 x 2 list."""
+    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
+    return [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
+
+
 def _left_side_components(model, theta, x, v, a, y):
     q, dq = components(x), components(v)
     th = components(theta, model.num_params)
-    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
-    friction = [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
+    friction = _velocity_matrix(model, q, dq, th)
     inertia = _matvec(model.mass_matrix(q, th), components(a))
     drag = _matvec(friction, components(y))
     gravity = model.gravity(q, th)
@@ -135,9 +140,7 @@ def acceleration(model: RobotModel, theta, x, v, tau) -> jax.Array:
     """``ẍ = M^{-1} (τ - C v - D v - g)`` per robot, with the TRUE ``θ``; ``[N, 2, *B]``."""
     q, dq = components(x), components(v)
     th = components(theta, model.num_params)
-    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
-    friction = [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
-    drag = _matvec(friction, dq)
+    drag = _matvec(_velocity_matrix(model, q, dq, th), dq)
     gravity = model.gravity(q, th)
     t = components(tau)
     rhs = [t[r] - drag[r] - gravity[r] for r in range(2)]

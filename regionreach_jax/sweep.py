@@ -48,6 +48,8 @@ class SweepSpec:
       axes: axis key -> list of member values, in expansion order (one entry per member).
       num_members: B.
       source: the sweep file's text (saved beside the results).
+      ic: initial-condition perturbation settings (``perturbations``, ``x_scale``,
+        ``v_scale``, ``seed``); member values of the ``initial_conditions`` axis index them.
     """
 
     base: Scenario
