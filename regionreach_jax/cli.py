@@ -95,6 +95,30 @@ def cmd_plot_sweep(args) -> int:
     return 0
 
 
+def cmd_tune(args) -> int:
+    dtype = _enable_dtype(args.f32)
+    from . import tune as tune_lib
+
+    spec = tune_lib.load_tune(args.file)
+    result = tune_lib.tune(spec, args.out, steps=args.steps, dtype=dtype, progress=not args.quiet)
+    print("\n".join(tune_lib.summary_lines(result)))
+    print(
+        f"wrote {args.out}/: history.csv, tuned.toml, final_metrics.json, tune_summary.json, "
+        "loss_curve.png, before_after.png, checkpoint.npz"
+    )
+    return 0
+
+
+def cmd_report(args) -> int:
+    _use_all_cores()
+    _enable_dtype(False)
+    from . import report
+
+    settings = report.Settings.quick() if args.quick else report.Settings()
+    report.reproduction(args.out, data_dir=args.data, settings=settings, progress=not args.quiet)
+    return 0
+
+
 def _add_run_options(command) -> None:
     """Options shared by the commands that run simulations."""
     command.add_argument("--f32", action="store_true", help="float32 (default float64)")
@@ -125,6 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--y", required=True, help="axis on y")
     ps.add_argument("--metric", default="final_max_velocity_error", help="metric to colour by")
     ps.set_defaults(func=cmd_plot_sweep)
+    tu = sub.add_parser("tune", help="tune gains by gradient descent through the rollout (resumable)")
+    tu.add_argument("file", help="tune file (.toml)")
+    tu.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
+    tu.add_argument("--steps", type=int, help="optimiser steps (default: the file's optimizer.steps)")
+    _add_run_options(tu)
+    tu.set_defaults(func=cmd_tune)
+    rep = sub.add_parser("report", help="regenerate a report (reproduction: docs/REPRODUCTION.md)")
+    rep.add_argument("name", choices=["reproduction"], help="which report")
+    rep.add_argument("--out", required=True, help="folder for the markdown, figures and JSON (e.g. docs/)")
+    rep.add_argument("--data", help="folder for the raw sweep tables (default OUT/reproduction_data)")
+    rep.add_argument("--quick", action="store_true", help="tiny sizes and 2 s horizons (a smoke test)")
+    rep.add_argument("--quiet", action="store_true", help="no progress bars")
+    rep.set_defaults(func=cmd_report)
     return parser
 
 

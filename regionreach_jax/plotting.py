@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import regions  # noqa: E402
+from .simulation import reference_along  # noqa: E402
 
 _MAX_PAIRS = 64  # beyond this, distances are drawn as the min / percentiles over pairs
 _MAX_PATHS = 40  # beyond this, a sample of paths over a density of final positions
@@ -25,15 +23,6 @@ def _region_outline(constraint, center, num=200):
         a, b = constraint["axes"]
     c = np.asarray(center) + np.asarray(constraint["offset"])
     return c[0] + a * np.cos(phi), c[1] + b * np.sin(phi)
-
-
-def _reference(scenario, t):
-    """``x_0(t)`` and ``ẋ_0(t)`` at the saved times, ``[T, 2]`` each (the package's own formula)."""
-    ref = scenario.params(jnp.asarray(t).dtype).reference
-    x0, xd0, _ = jax.vmap(
-        lambda ti: regions.reference_state(scenario.data["region"]["reference"]["kind"], ref, ti)
-    )(jnp.asarray(t))
-    return np.asarray(x0), np.asarray(xd0)
 
 
 def _pairwise_distances(x):
@@ -69,7 +58,7 @@ def fig1(result, path=None, title=None):
         ax.plot(
             x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6
         )
-    centers, _ = _reference(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
+    centers, _ = reference_along(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
     for k, c in enumerate(centers):
         for con in constraints:
             ax.plot(*_region_outline(con, c), color="0.4", lw=1, ls="--" if k < len(centers) - 1 else "-")
@@ -103,7 +92,7 @@ def fig1(result, path=None, title=None):
     ax.set_xlabel("t [s]")
     _mark_event(ax, result)
 
-    _, vel = _reference(result.scenario, t)
+    _, vel = reference_along(result.scenario, t)
     for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
         for i in paths:
             ax.plot(t, v[:, i, dim], color=colors[i], lw=0.8)
@@ -258,3 +247,63 @@ def _edges(centers, log):
         mid = 0.5 * (c[1:] + c[:-1])
         e = np.concatenate([[2 * c[0] - mid[0]], mid, [2 * c[-1] - mid[-1]]])
     return 10**e if log else e
+
+
+def loss_curve(history, path=None):
+    """Tuning loss and its terms against the optimiser step (log scale)."""
+    steps = [row["step"] for row in history]
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    ax.semilogy(steps, [row["loss"] for row in history], color="k", lw=2, label="loss")
+    for term in ("violation", "velocity", "effort", "safety"):
+        values = np.array([row[term] for row in history], float)
+        if np.any(values > 0):
+            ax.semilogy(steps, np.where(values > 0, values, np.nan), lw=1, label=term)
+    rejected = [row["step"] for row in history if row.get("rejected")]
+    for s in rejected:
+        ax.axvline(s, color="crimson", lw=0.6, ls=":")
+    ax.set_xlabel("optimiser step")
+    ax.set_title(
+        "tuning loss" + (f" ({len(rejected)} steps retried after a non-finite loss)" if rejected else "")
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def before_after(before, after, path=None):
+    """Paths, pairwise distances and velocity error of two runs side by side (tuning)."""
+    fig, axes = plt.subplots(3, 2, figsize=(12, 12))
+    for col, (label, result) in enumerate((("before", before), ("after", after))):
+        traj = result.trajectory
+        t, x, v = traj["t"], traj["x"], traj["v"]
+        n = x.shape[1]
+        data = result.scenario.data
+        constraints = data["region"].get("constraints", [data["region"]])
+        centers, vel = reference_along(result.scenario, t)
+        ax = axes[0, col]
+        for i in range(min(n, _MAX_PATHS)):
+            ax.plot(x[:, i, 0], x[:, i, 1], lw=0.9)
+        for con in constraints:
+            ax.plot(*_region_outline(con, centers[-1]), color="0.3", lw=1)
+        ax.set_aspect("equal", adjustable="datalim")
+        status = "completed" if result.metrics["completed"] else result.metrics["status"]
+        ax.set_title(f"{label}: paths ({status}, t = {t[-1]:.3g} s)")
+        d = _pairwise_distances(x if n <= 40 else x[:, :40])
+        axes[1, col].semilogy(t, d.min(-1), color="k")
+        axes[1, col].axhline(data["collision"]["r"], color="crimson", label="r")
+        axes[1, col].axhline(data["collision"]["R"], color="tab:orange", ls="--", label="R")
+        axes[1, col].set_title(f"{label}: min pairwise distance")
+        axes[1, col].legend(fontsize=8)
+        err = np.linalg.norm(v - vel[:, None, :], axis=-1).max(-1)
+        axes[2, col].semilogy(t, np.maximum(err, 1e-12), color="tab:blue")
+        axes[2, col].set_title(f"{label}: max_i |v_i - dx0/dt|")
+        axes[2, col].set_xlabel("t [s]")
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig

@@ -470,11 +470,29 @@ def load_scenario(path) -> Scenario:
     return Scenario.from_dict(data)
 
 
-PRESETS = {"paper": dict}
+def _paper_stabilized() -> dict:
+    """The paper's example with the modifications it needs to meet Fig. 1's four claims
+    (found and justified in docs/REPRODUCTION.md: removing any one of them fails a claim)."""
+    return {
+        "name": "paper-stabilized",
+        "modifications": {
+            "estimator_kappa": 300.0,  # position feedback: the estimator tracks an accelerating x_0
+            "coupling": "none",  # no (1/rho) collision term in the estimator (it escapes)
+            "gain_law": "frozen",  # alpha, beta stay at alpha0, beta0 (the paper's laws escape)
+            "region_margin": 0.35,  # aim at the radius-0.65 circle so robots end inside radius 1
+            "repulsion_range": 0.7,  # repel within R_c = 0.7 so final distances exceed R = 0.5
+        },
+        # Retuned: the paper's K = 3, Gamma = 1 leave a velocity error of about 0.2 at t = 30.
+        "gains": {"K": [10.0, 10.0], "Gamma": [10.0, 10.0, 10.0, 10.0]},
+    }
+
+
+PRESETS = {"paper": dict, "paper-stabilized": _paper_stabilized}
 
 
 def preset(name: str) -> Scenario:
-    """A built-in scenario; ``paper`` is the paper's Section 3 example."""
+    """A built-in scenario: ``paper`` is the paper's Section 3 example, ``paper-stabilized``
+    the same with the modifications that make it meet the paper's claims."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
     return Scenario.from_dict(PRESETS[name]())

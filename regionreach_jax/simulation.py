@@ -170,6 +170,14 @@ def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | N
     return text
 
 
+def reference_along(scenario: Scenario, t) -> tuple[np.ndarray, np.ndarray]:
+    """``x_0(t)`` and ``ẋ_0(t)`` at the times ``t [T]``, ``[T, 2]`` each (the package's own formula)."""
+    ref = scenario.params(jnp.asarray(t).dtype).reference
+    kind = scenario.data["region"]["reference"]["kind"]
+    x0, xd0, _ = jax.vmap(lambda ti: regions.reference_state(kind, ref, ti))(jnp.asarray(t))
+    return np.asarray(x0), np.asarray(xd0)
+
+
 def _fmt(value) -> str:
     return value if isinstance(value, str) else f"{value:.3g}"
 

@@ -3,6 +3,7 @@
 import json
 
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 import regionreach_jax as rr
@@ -25,3 +26,30 @@ def test_float32_escapes_earlier_than_float64():
     m64 = rr.simulate(rr.preset("paper"), dtype=jnp.float64).metrics
     assert m32["diverged"] and m64["diverged"]
     assert m32["event_time"] < m64["event_time"]
+
+
+@pytest.mark.slow
+def test_paper_stabilized_meets_the_claims_at_dt_and_dt_half():
+    scenario = rr.preset("paper-stabilized")
+    full = rr.simulate(scenario)
+    half = rr.simulate(scenario.replace(dt=scenario.data["dt"] / 2))
+    for result in (full, half):
+        assert result.metrics["completed"]
+        assert all(claim.held for claim in result.claims()), result.claims()
+    gap = np.linalg.norm(full.trajectory["x"][-1] - half.trajectory["x"][-1], axis=-1)
+    assert gap.max() < 1e-3
+
+
+@pytest.mark.slow
+def test_reproduction_report_quick(tmp_path):
+    from regionreach_jax import report
+
+    numbers = report.reproduction(
+        tmp_path, settings=report.Settings.quick(), progress=False, log=lambda _: None
+    )
+    text = (tmp_path / "REPRODUCTION.md").read_text()
+    for figure in ("repro_literal_fig1.png", "repro_survival_eta_gamma.png", "repro_stabilized_fig1.png"):
+        assert (tmp_path / figure).exists() and figure in text
+    assert numbers["literal"]["escape"]["order"][0] == "1/ρ_i"  # the 1/rho term runs away first
+    assert len(numbers["alone"]) == len(report.ALONE) and len(numbers["minus_one"]) == len(report.MINUS_ONE)
+    assert json.loads((tmp_path / "reproduction.json").read_text())["theorem"]["holds"] is False
