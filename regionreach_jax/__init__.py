@@ -13,6 +13,8 @@ from .integrate import Carry, Monitors, init_carry, rk4, rollout
 from .metrics import summarize
 from .scenario import Scenario, load_scenario, preset, resolve
 from .simulation import Result, fig1_claims, simulate, theorem_condition
+from .sweep import load_sweep, parse_sweep
+from .tune import TuneResult, load_tune, parse_tune
 
 __all__ = [
     "Carry",
@@ -23,6 +25,7 @@ __all__ = [
     "Params",
     "Result",
     "Scenario",
+    "TuneResult",
     "State",
     "closed_loop",
     "fig1_claims",
@@ -30,7 +33,11 @@ __all__ = [
     "initial_state",
     "lambda_min",
     "load_scenario",
+    "load_sweep",
+    "load_tune",
     "make_graph",
+    "parse_sweep",
+    "parse_tune",
     "preset",
     "resolve",
     "rk4",

@@ -1,0 +1,142 @@
+"""Gradient cost: forward vs reverse-mode gradient time and peak memory of the tuning loss.
+
+The loss is the tuner's (``regionreach_jax.tune.make_loss``) on the ``paper-stabilized``
+preset, differentiated with respect to its gains (K, Γ, γ, α0, β0, l_1, κ). Each case runs
+in its own process, so its peak resident memory is its own:
+
+    python benchmarks/gradient_cost.py [--steps 1000 30000] [--chunk 200] [--json PATH]
+
+Cases: every step count with checkpointing (nested scan, ``jax.checkpoint`` per chunk of
+``--chunk`` steps) and without (one scan that stores every step's residuals). Times are the
+best of ``--repeats`` runs after compiling; compile time is reported separately.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import resource
+import subprocess
+import sys
+import time
+
+KEYS = [
+    "gains.K",
+    "gains.Gamma",
+    "gains.gamma",
+    "gains.alpha0",
+    "gains.beta0",
+    "gains.l[0]",
+    "modifications.estimator_kappa",
+]
+
+
+def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    from regionreach_jax import tune
+
+    spec = tune.parse_tune(
+        {
+            "base": "paper-stabilized",
+            "overrides": {"t_final": steps * 1e-3},
+            "parameters": {k: {} for k in KEYS},
+            "loss": {"effort": 1e-6, "window": 0.5},
+            "options": {"checkpoint_every": chunk if checkpoint else steps},
+        }
+    )
+    u0 = {
+        p.key: jnp.asarray(p.to_unconstrained(v))
+        for p, v in zip(spec.parameters, spec.start_values().values())
+    }
+    fun = tune.objective(spec)
+    forward = jax.jit(lambda u: fun(u)[0])
+    gradient = jax.jit(jax.grad(lambda u: fun(u)[0]))
+
+    def timed(f):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(u0))
+        first = time.perf_counter() - t0
+        best = float("inf")
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(u0))
+            best = min(best, time.perf_counter() - t0)
+        return first - best, best
+
+    fwd_compile, fwd = timed(forward)
+    grad_compile, grad = timed(gradient)
+    return {
+        "steps": steps,
+        "checkpoint": checkpoint,
+        "chunk": chunk if checkpoint else None,
+        "forward_s": fwd,
+        "gradient_s": grad,
+        "ratio": grad / fwd,
+        "forward_compile_s": fwd_compile,
+        "gradient_compile_s": grad_compile,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, nargs="+", default=[1000, 30000])
+    parser.add_argument("--chunk", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--no-plain", action="store_true", help="skip the cases without checkpointing")
+    parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--case", nargs=2, help=argparse.SUPPRESS)  # child process: STEPS CHECKPOINT
+    args = parser.parse_args(argv)
+    if args.case:
+        print(json.dumps(run_case(int(args.case[0]), args.case[1] == "1", args.chunk, args.repeats)))
+        return {}
+    rows = []
+    print("paper-stabilized, gradient of the tuning loss w.r.t. 10 gain entries, float64")
+    head = f"{'steps':>7}{'ckpt':>6}{'forward s':>11}{'gradient s':>12}{'ratio':>7}"
+    print(head + f"{'compile s':>11}{'peak MB':>9}")
+    for steps in args.steps:
+        for checkpoint in (True, False):
+            if not checkpoint and args.no_plain:
+                continue
+            cmd = [
+                sys.executable,
+                __file__,
+                "--case",
+                str(steps),
+                "1" if checkpoint else "0",
+                "--chunk",
+                str(args.chunk),
+                "--repeats",
+                str(args.repeats),
+            ]
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                row = {
+                    "steps": steps,
+                    "checkpoint": checkpoint,
+                    "forward_s": None,
+                    "gradient_s": None,
+                    "peak_rss_mb": None,
+                    "error": done.stderr.strip().splitlines()[-1:],
+                }
+                print(f"{steps:>7}{str(checkpoint):>6}  failed: {row['error']}")
+            else:
+                row = json.loads(done.stdout.strip().splitlines()[-1])
+                print(
+                    f"{steps:>7}{str(checkpoint):>6}{row['forward_s']:>11.3f}{row['gradient_s']:>12.3f}"
+                    f"{row['ratio']:>7.2f}{row['gradient_compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
+                )
+            rows.append(row)
+    result = {"rows": rows}
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()

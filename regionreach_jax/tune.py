@@ -1,0 +1,785 @@
+"""Gradient-based gain tuning through the whole rollout: ``tune(spec) -> TuneResult``.
+
+The loss is carried through the RK4 rollout as running integrals (no saved trajectory), so
+its gradient is one reverse pass over a ``lax.scan``. Memory stays bounded on long horizons
+by a nested scan whose chunks are ``jax.checkpoint``-ed (recomputed in the backward pass).
+
+Loss (weights and window are settings, see :class:`LossSettings`)::
+
+    L = w_violation ∫ Σ_i P_Ω(x_i) dt                  true region, unit l_k (not the tuned l)
+      + w_velocity  (1/T_w) ∫_{T-T_w}^{T} Σ_i |v_i − ẋ_0|² dt
+      + w_effort    ∫ Σ_i |τ_i|² dt
+      + w_safety    ∫ exp((r − d_soft) / width) dt      d_soft: soft-min of pairwise distances
+
+    loss = L / (1 + L / cap)                              completed runs: in [0, cap)
+    loss = cap (2 − t_stop / T) + L_stop / (1 + L_stop / cap)   stopped runs: >= cap
+
+so a run that diverges or crosses the barrier scores strictly worse than any completed one,
+and earlier stops score worse than later ones. A step whose result is non-finite is frozen
+out of the carry and its backward pass returns zeros (a ``custom_vjp``), so a diverging run
+gives finite gradients. For ``L`` well below ``cap`` the loss is ``L``.
+
+Each tuned value lives in an unconstrained coordinate: ``log`` for positive gains (default)
+or ``linear``; with bounds ``[lo, hi]`` a sigmoid maps onto them.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import json
+import math
+import pathlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import collision, regions
+from .controller import Config, Params, closed_loop, initial_state
+from .integrate import rk4
+from .scenario import MODIFICATION_NUMBERS, PRESETS, Scenario, load_scenario, preset
+from .sweep import _flatten, perturbed_initial_conditions
+
+# Dotted scenario key -> path of the Params leaf it sets.
+TUNABLE = {
+    "gains.K": ("K",),
+    "gains.Gamma": ("Gamma",),
+    "gains.gamma": ("gamma",),
+    "gains.eta": ("eta",),
+    "gains.alpha0": ("alpha0",),
+    "gains.beta0": ("beta0",),
+    "gains.l": ("region", "l"),
+} | {f"modifications.{name}": ("mods", name) for name in MODIFICATION_NUMBERS}
+
+OPTIMIZERS = {"adam": optax.adam, "adamw": optax.adamw, "sgd": optax.sgd, "rmsprop": optax.rmsprop}
+SCHEDULES = ("constant", "cosine", "exponential")
+TRANSFORMS = ("log", "linear")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSettings:
+    """Weights of the loss terms and their settings (all hashable: part of the compile key)."""
+
+    violation: float = 1.0
+    velocity: float = 1.0
+    effort: float = 0.0
+    safety: float = 1.0
+    window: float = 5.0  # seconds at the end over which the velocity mismatch is averaged
+    safety_width: float = 0.05  # length scale of the safety term, and of the soft-min
+    cap: float = 100.0  # completed runs score below cap, stopped runs at least cap
+
+    def __post_init__(self):
+        for name in ("violation", "velocity", "effort", "safety"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"loss.{name}: a weight must be >= 0, got {getattr(self, name)}")
+        for name in ("window", "safety_width", "cap"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"loss.{name}: must be > 0, got {getattr(self, name)}")
+
+
+TERMS = ("violation", "velocity", "effort", "safety")
+
+
+@dataclasses.dataclass(frozen=True)
+class Parameter:
+    """One tuned scenario value: its key, unconstrained transform and optional bounds."""
+
+    key: str
+    transform: str = "log"
+    bounds: tuple[float, float] | None = None
+
+    def to_unconstrained(self, value):
+        value = np.asarray(value, float)
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            if np.any(value <= lo) or np.any(value >= hi):
+                raise ValueError(
+                    f"parameters.{self.key}: start value {value} must lie inside bounds {self.bounds}"
+                )
+            frac = (
+                (np.log(value / lo) / np.log(hi / lo))
+                if self.transform == "log"
+                else (value - lo) / (hi - lo)
+            )
+            return np.log(frac / (1 - frac))
+        if self.transform == "log":
+            if np.any(value <= 0):
+                raise ValueError(
+                    f"parameters.{self.key}: transform 'log' needs a positive start value, got {value}"
+                )
+            return np.log(value)
+        return value
+
+    def to_value(self, u):
+        if self.bounds is not None:
+            lo, hi = self.bounds
+            frac = jax.nn.sigmoid(u)
+            return lo * (hi / lo) ** frac if self.transform == "log" else lo + (hi - lo) * frac
+        return jnp.exp(u) if self.transform == "log" else u
+
+
+def _split_key(key: str) -> tuple[str, int | None]:
+    if key.endswith("]") and "[" in key:
+        name, idx = key[:-1].split("[")
+        return name, int(idx)
+    return key, None
+
+
+def set_value(params: Params, key: str, value) -> Params:
+    """``params`` with the leaf addressed by a dotted scenario key replaced (``gains.K[0]``
+    sets one entry)."""
+    name, index = _split_key(key)
+    path = TUNABLE[name]
+
+    def replace(node, path):
+        head, *rest = path
+        child = getattr(node, head)
+        if rest:
+            new = replace(child, rest)
+        else:
+            new = jnp.asarray(value, child.dtype)
+            new = child.at[index].set(new) if index is not None else jnp.broadcast_to(new, child.shape)
+        return dataclasses.replace(node, **{head: new})
+
+    return replace(params, path)
+
+
+def _nonfinite_safe(step):
+    """``step(t, y, params)`` whose backward pass is zero where its output is non-finite, so
+    a diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients."""
+
+    @jax.custom_vjp
+    def safe(t, y, params):
+        return step(t, y, params)
+
+    def fwd(t, y, params):
+        out, vjp = jax.vjp(step, t, y, params)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(out)]))
+        return out, (vjp, finite)
+
+    def bwd(res, cotangent):
+        vjp, finite = res
+        grads = vjp(cotangent)
+        return jax.tree.map(
+            lambda g: g if g.dtype == jax.dtypes.float0 else jnp.where(finite, g, jnp.zeros_like(g)), grads
+        )
+
+    safe.defvjp(fwd, bwd)
+    return safe
+
+
+def soft_min_distance(x, width):
+    """Smooth lower bound-ish of the smallest pairwise distance: ``-w log Σ_{i<j} exp(-d_ij / w)``."""
+    n = x.shape[0]
+    i, j = np.triu_indices(n, k=1)
+    d2 = jnp.sum((x[i] - x[j]) ** 2, axis=1)
+    d = jnp.sqrt(jnp.maximum(d2, 1e-30))
+    return -width * jax.nn.logsumexp(-d / width)
+
+
+def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None = 200, safe_backward=True):
+    """``loss(params) -> (loss, terms)`` for one run (``terms``: each weighted term, ``L``,
+    ``completed`` and ``t_stop``). ``checkpoint_every``: steps per ``jax.checkpoint``-ed
+    chunk of the nested scan (``None``: a plain scan that stores every step).
+    ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``)."""
+    field = closed_loop(cfg)
+    step = rk4(field, cfg.dt)
+    if safe_backward:
+        step = _nonfinite_safe(step)
+    num_steps = cfg.num_steps
+    t_final = num_steps * cfg.dt
+    window = min(settings.window, t_final)
+
+    def one_step(params, carry, k):
+        state, alive, acc, steps_alive = carry
+        dtype = state.x.dtype
+        t = k.astype(dtype) * cfg.dt
+        new, aux = step(t, state, params)
+        d2, _ = collision.closest_pairs(new.x, params.r**2)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(new)]))
+        small = jnp.all(
+            jnp.stack(
+                [jnp.all(jnp.abs(leaf) <= params.divergence_threshold) for leaf in jax.tree.leaves(new)]
+            )
+        )
+        ok = finite & small & (d2 > params.r**2)
+        x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
+        unit_l = dataclasses.replace(params.region, l=jnp.ones_like(params.region.l))
+        rates = {
+            "violation": jnp.sum(regions.potential(cfg.shapes, unit_l, state.x, x0)),
+            "velocity": jnp.where(t >= t_final - window - 0.5 * cfg.dt, 1.0 / window, 0.0)
+            * jnp.sum((state.v - xd0) ** 2),
+            "effort": jnp.sum(aux.tau**2),
+            "safety": jnp.exp(
+                (params.r - soft_min_distance(state.x, settings.safety_width)) / settings.safety_width
+            ),
+        }
+        # Left-point rule on the steps the run actually took (a stopped run accrues nothing more).
+        acc = {name: acc[name] + jnp.where(alive, cfg.dt * rates[name], 0.0) for name in TERMS}
+        take = alive & ok
+        state = jax.tree.map(lambda a, b: jnp.where(take, a, b), new, state)
+        return (state, take, acc, steps_alive + take.astype(jnp.int32)), None
+
+    def rollout(params):
+        state = initial_state(params)
+        zero = jnp.zeros((), state.x.dtype)
+        carry = (state, jnp.array(True), {name: zero for name in TERMS}, jnp.zeros((), jnp.int32))
+        ks = jnp.arange(num_steps)
+        body = functools.partial(one_step, params)
+        if checkpoint_every is None or checkpoint_every >= num_steps:
+            carry, _ = jax.lax.scan(body, carry, ks)
+            return carry
+        chunks, rest = divmod(num_steps, checkpoint_every)
+
+        @jax.checkpoint
+        def chunk(carry, ks_chunk):
+            carry, _ = jax.lax.scan(body, carry, ks_chunk)
+            return carry, None
+
+        carry, _ = jax.lax.scan(
+            chunk, carry, ks[: chunks * checkpoint_every].reshape(chunks, checkpoint_every)
+        )
+        if rest:
+            carry, _ = jax.lax.scan(body, carry, ks[chunks * checkpoint_every :])
+        return carry
+
+    def loss(params):
+        _, alive, acc, steps_alive = rollout(params)
+        weights = {name: getattr(settings, name) for name in TERMS}
+        terms = {name: weights[name] * acc[name] for name in TERMS}
+        total = sum(terms.values())
+        squashed = total / (1.0 + total / settings.cap)
+        t_stop = steps_alive.astype(total.dtype) * cfg.dt
+        stopped = settings.cap * (2.0 - t_stop / t_final) + squashed
+        value = jnp.where(alive, squashed, stopped)
+        return value, terms | {"L": total, "completed": alive, "t_stop": t_stop}
+
+    return loss
+
+
+# --------------------------------------------------------------------------------------
+# Tune specs (TOML) and the optimisation loop
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """A parsed tune file: base scenario, tuned parameters, loss, optimiser, robustness."""
+
+    base: Scenario
+    parameters: tuple[Parameter, ...]
+    loss: LossSettings = LossSettings()
+    optimizer: str = "adam"
+    learning_rate: float = 0.05
+    schedule: str = "constant"
+    clip_norm: float = 1.0
+    steps: int = 50
+    checkpoint_every: int = 200
+    perturbations: int = 0
+    holdout: int = 0
+    x_scale: float = 0.1
+    v_scale: float = 0.1
+    seed: int = 0
+    source: str = ""
+
+    def start_values(self) -> dict:
+        values = {}
+        for p in self.parameters:
+            name, index = _split_key(p.key)
+            table, leaf = name.split(".")
+            value = self.base.data[table][leaf]
+            values[p.key] = value[index] if index is not None else value
+        return values
+
+
+_SPEC_KEYS = {"base", "overrides", "parameters", "loss", "optimizer", "robust", "options"}
+
+
+def _require_table(data, key):
+    value = data.get(key, {})
+    if not isinstance(value, dict):
+        raise ValueError(f"{key}: expected a table")
+    return value
+
+
+def _known(table: dict, allowed: set, where: str):
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown key (known: {sorted(allowed)})")
+
+
+def _positive_number(value, key, integer=False, nonnegative=False):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    ok = ok and (value >= 0 if nonnegative else value > 0) and (not integer or float(value).is_integer())
+    if not ok:
+        kind = "integer" if integer else "number"
+        raise ValueError(
+            f"{key}: expected a {'non-negative' if nonnegative else 'positive'} {kind}, got {value!r}"
+        )
+    return int(value) if integer else float(value)
+
+
+def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = None) -> TuneSpec:
+    """Validate a tune dict (the TOML of ``regionreach tune``)."""
+    _known(data, _SPEC_KEYS, "tune")
+    base_name = data.get("base", "paper")
+    if not isinstance(base_name, str):
+        raise ValueError(f"base: expected a preset name or a scenario path, got {base_name!r}")
+    if base_name in PRESETS:
+        base = preset(base_name)
+    else:
+        path = (base_dir or pathlib.Path.cwd()) / base_name
+        if not path.exists():
+            raise ValueError(f"base: {base_name!r} is neither a preset ({sorted(PRESETS)}) nor a file")
+        base = load_scenario(path)
+    base = base.replace(**_flatten(_require_table(data, "overrides")))
+
+    params_table = _require_table(data, "parameters")
+    if not params_table:
+        raise ValueError('parameters: name at least one scenario value to tune, e.g. "gains.K" = {}')
+    parameters = []
+    for key, opts in params_table.items():
+        name, index = _split_key(key)
+        if name not in TUNABLE:
+            raise ValueError(
+                f"parameters.{key}: not tunable (tunable: {sorted(TUNABLE)}, with [i] for one entry)"
+            )
+        if not isinstance(opts, dict):
+            raise ValueError(f"parameters.{key}: expected a table such as {{ transform = 'log' }}")
+        _known(opts, {"transform", "bounds"}, f"parameters.{key}")
+        transform = opts.get("transform", "log")
+        if transform not in TRANSFORMS:
+            raise ValueError(f"parameters.{key}.transform: {transform!r} is not one of {TRANSFORMS}")
+        bounds = opts.get("bounds")
+        if bounds is not None:
+            if not (
+                isinstance(bounds, list)
+                and len(bounds) == 2
+                and all(isinstance(b, (int, float)) for b in bounds)
+            ):
+                raise ValueError(f"parameters.{key}.bounds: expected [lo, hi], got {bounds!r}")
+            lo, hi = map(float, bounds)
+            if not lo < hi or (transform == "log" and lo <= 0):
+                raise ValueError(
+                    f"parameters.{key}.bounds: need lo < hi (and lo > 0 for 'log'), got {bounds}"
+                )
+            bounds = (lo, hi)
+        parameters.append(Parameter(key, transform, bounds))
+    spec_params = tuple(parameters)
+
+    loss_table = _require_table(data, "loss")
+    _known(loss_table, {f.name for f in dataclasses.fields(LossSettings)}, "loss")
+    loss = LossSettings(**{k: float(v) for k, v in loss_table.items()})
+
+    opt = _require_table(data, "optimizer")
+    _known(opt, {"name", "learning_rate", "schedule", "clip_norm", "steps"}, "optimizer")
+    name = opt.get("name", "adam")
+    if name not in OPTIMIZERS:
+        raise ValueError(f"optimizer.name: {name!r} is not one of {sorted(OPTIMIZERS)}")
+    schedule = opt.get("schedule", "constant")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"optimizer.schedule: {schedule!r} is not one of {SCHEDULES}")
+
+    robust = _require_table(data, "robust")
+    _known(robust, {"perturbations", "holdout", "x_scale", "v_scale", "seed"}, "robust")
+    options = _require_table(data, "options")
+    _known(options, {"checkpoint_every"}, "options")
+
+    spec = TuneSpec(
+        base=base,
+        parameters=spec_params,
+        loss=loss,
+        optimizer=name,
+        learning_rate=_positive_number(opt.get("learning_rate", 0.05), "optimizer.learning_rate"),
+        schedule=schedule,
+        clip_norm=_positive_number(opt.get("clip_norm", 1.0), "optimizer.clip_norm"),
+        steps=_positive_number(opt.get("steps", 50), "optimizer.steps", integer=True),
+        checkpoint_every=_positive_number(
+            options.get("checkpoint_every", 200), "options.checkpoint_every", integer=True
+        ),
+        perturbations=_positive_number(robust.get("perturbations", 0), "robust.perturbations", True, True),
+        holdout=_positive_number(robust.get("holdout", 0), "robust.holdout", True, True),
+        x_scale=_positive_number(robust.get("x_scale", 0.1), "robust.x_scale", nonnegative=True),
+        v_scale=_positive_number(robust.get("v_scale", 0.1), "robust.v_scale", nonnegative=True),
+        seed=int(robust.get("seed", 0)),
+        source=source,
+    )
+    for p in spec.parameters:  # start values must be valid in their coordinates
+        p.to_unconstrained(spec.start_values()[p.key])
+    return spec
+
+
+def load_tune(path) -> TuneSpec:
+    import tomllib
+
+    path = pathlib.Path(path)
+    text = path.read_text()
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not a valid TOML file: {err}") from None
+    return parse_tune(data, source=text, base_dir=path.parent)
+
+
+def _schedule(spec: TuneSpec):
+    lr = spec.learning_rate
+    if spec.schedule == "cosine":
+        return optax.cosine_decay_schedule(lr, spec.steps)
+    if spec.schedule == "exponential":
+        return optax.exponential_decay(lr, transition_steps=max(1, spec.steps // 4), decay_rate=0.5)
+    return lr
+
+
+def make_optimizer(spec: TuneSpec) -> optax.GradientTransformation:
+    return optax.chain(optax.clip_by_global_norm(spec.clip_norm), OPTIMIZERS[spec.optimizer](_schedule(spec)))
+
+
+def _with_values(params: Params, u: dict, parameters: tuple[Parameter, ...]) -> Params:
+    by_key = {p.key: p for p in parameters}
+    for key, value in u.items():
+        params = set_value(params, key, by_key[key].to_value(value))
+    return params
+
+
+@functools.lru_cache(maxsize=32)
+def _loss_fn(cfg: Config, settings: LossSettings, checkpoint_every, parameters, safe_backward=True):
+    """``f(u, base_params, x0s, v0s) -> (loss, terms)``; cached so equal specs share compiles."""
+    loss = make_loss(cfg, settings, checkpoint_every, safe_backward)
+
+    def f(u, base_params, x0s, v0s):
+        params = _with_values(base_params, u, parameters)
+        if x0s is None:
+            return loss(params)
+
+        def one(x0, v0):
+            return loss(dataclasses.replace(params, init=dataclasses.replace(params.init, x0=x0, v0=v0)))
+
+        values, terms = jax.vmap(one)(x0s, v0s)
+        return jnp.mean(values), jax.tree.map(lambda a: jnp.mean(a.astype(values.dtype)), terms)
+
+    return f
+
+
+@functools.lru_cache(maxsize=32)
+def _compiled(cfg, settings, checkpoint_every, parameters, gradient: bool, safe_backward=True):
+    f = _loss_fn(cfg, settings, checkpoint_every, parameters, safe_backward)
+    return jax.jit(jax.value_and_grad(f, has_aux=True) if gradient else f)
+
+
+def _arguments(spec: TuneSpec, dtype, seeds):
+    base_params = spec.base.params(dtype)
+    if not seeds:
+        return base_params, None, None
+    ics = [perturbed_initial_conditions(spec.base, _ic(spec), s) for s in seeds]
+    x0s = jnp.asarray(np.array([ic[0] for ic in ics]), dtype)
+    v0s = jnp.asarray(np.array([ic[1] for ic in ics]), dtype)
+    return base_params, x0s, v0s
+
+
+def objective(
+    spec: TuneSpec, dtype=None, *, seeds=None, gradient: bool = False, jit: bool = True, safe_backward=True
+):
+    """``f(u) -> (loss, terms)`` over unconstrained values ``u`` (a dict by key), or with
+    ``gradient=True`` ``f(u) -> ((loss, terms), grads)``: the mean over the initial-condition
+    perturbations ``seeds`` (``None``: the base initial conditions). Compiles are shared by
+    specs with the same structure, loss settings and parameters. ``safe_backward=False``:
+    see :func:`make_loss` (for forward-mode checks)."""
+    dtype = dtype or jnp.result_type(float)
+    key = (spec.base.config(), spec.loss, spec.checkpoint_every, spec.parameters)
+    args = _arguments(spec, dtype, seeds)
+    if jit:
+        f = _compiled(*key, gradient, safe_backward)
+    else:
+        f = _loss_fn(*key, safe_backward)
+        f = jax.value_and_grad(f, has_aux=True) if gradient else f
+    return lambda u: f(u, *args)
+
+
+def _ic(spec: TuneSpec) -> dict:
+    return {"seed": spec.seed, "x_scale": spec.x_scale, "v_scale": spec.v_scale}
+
+
+def training_seeds(spec: TuneSpec) -> list[int]:
+    return list(range(spec.perturbations))
+
+
+def holdout_seeds(spec: TuneSpec) -> list[int]:
+    return list(range(spec.perturbations, spec.perturbations + spec.holdout))
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """What :func:`tune` returns: the history, the tuned scenario and its metrics."""
+
+    history: list[dict]
+    start: dict
+    tuned: dict
+    tuned_scenario: Scenario
+    final_metrics: dict | None = None
+    holdout: dict | None = None
+
+
+def _finite(tree) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree.leaves(tree))
+
+
+def _values(spec: TuneSpec, u) -> dict:
+    by_key = {p.key: p for p in spec.parameters}
+    return {k: np.asarray(by_key[k].to_value(jnp.asarray(v))).tolist() for k, v in u.items()}
+
+
+def _history_row(step, value, terms, values, grad_norm, lr_scale, rejected) -> dict:
+    row = {"step": step, "loss": float(value)}
+    row |= {name: float(terms[name]) for name in (*TERMS, "L", "t_stop")}
+    row["completed"] = bool(terms["completed"] >= 0.5)
+    for key, v in values.items():
+        if isinstance(v, list):
+            row |= {f"{key}[{i}]": float(x) for i, x in enumerate(v)}
+        else:
+            row[key] = float(v)
+    row |= {"grad_norm": float(grad_norm), "lr_scale": lr_scale, "rejected": rejected}
+    return row
+
+
+def optimize(value_and_grad, u0: dict, optimizer, steps: int, *, state=None, on_step=None, max_retries=8):
+    """The descent loop with the non-finite guard (host side, so it is testable alone).
+
+    ``value_and_grad(u) -> ((loss, terms), grads)``. A step whose new point gives a non-finite
+    loss or gradient is rejected: the parameters go back, the step is halved and retried.
+    ``state``: ``(step, u, opt_state, lr_scale)`` to resume from. ``on_step(step, u, opt_state,
+    lr_scale, (loss, terms), grads, rejected)`` is called after each accepted evaluation.
+    Returns the final ``(u, opt_state)``.
+    """
+    if state is None:
+        step, u, opt_state, lr_scale = 0, u0, optimizer.init(u0), 1.0
+    else:
+        step, u, opt_state, lr_scale = state
+    (value, terms), grads = value_and_grad(u)
+    if not (_finite(value) and _finite(grads)):
+        raise FloatingPointError("the starting point gives a non-finite loss or gradient")
+    if on_step is not None and state is None:
+        on_step(step, u, opt_state, lr_scale, (value, terms), grads, 0)
+    while step < steps:
+        updates, new_state = optimizer.update(grads, opt_state, u)
+        rejected = 0
+        while True:
+            scale = lr_scale
+            trial = jax.tree.map(lambda p, d, scale=scale: p + scale * d, u, updates)
+            (t_value, t_terms), t_grads = value_and_grad(trial)
+            if _finite(t_value) and _finite(t_grads):
+                break
+            rejected += 1
+            lr_scale *= 0.5
+            if rejected > max_retries:
+                raise FloatingPointError(
+                    f"step {step + 1}: non-finite loss after {max_retries} step halvings"
+                )
+        step += 1
+        u, opt_state, value, terms, grads = trial, new_state, t_value, t_terms, t_grads
+        if on_step is not None:
+            on_step(step, u, opt_state, lr_scale, (value, terms), grads, rejected)
+    return u, opt_state
+
+
+def _save_checkpoint(path: pathlib.Path, step, u, opt_state, lr_scale, history):
+    leaves = jax.tree.leaves((u, opt_state))
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(
+        tmp, *[np.asarray(leaf) for leaf in leaves], meta=json.dumps({"step": step, "lr_scale": lr_scale})
+    )
+    tmp.replace(path)
+    _write_history(history, path.parent / "history.csv")
+
+
+def _load_checkpoint(path: pathlib.Path, u0, optimizer):
+    template = (u0, optimizer.init(u0))
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        leaves = [data[f"arr_{i}"] for i in range(len(jax.tree.leaves(template)))]
+    treedef = jax.tree.structure(template)
+    like = jax.tree.leaves(template)
+    u, opt_state = jax.tree.unflatten(
+        treedef, [jnp.asarray(v, dtype=jnp.asarray(t).dtype) for v, t in zip(leaves, like)]
+    )
+    return meta["step"], u, opt_state, meta["lr_scale"]
+
+
+def _write_history(history: list[dict], path: pathlib.Path):
+    if not history:
+        return
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(history[0]))
+        writer.writeheader()
+        writer.writerows(history)
+    tmp.replace(path)
+
+
+def _read_history(path: pathlib.Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    parsed = []
+    for row in rows:
+        out = {}
+        for k, v in row.items():
+            if k in ("step", "rejected"):
+                out[k] = int(v)
+            elif k == "completed":
+                out[k] = v == "True"
+            else:
+                out[k] = float(v)
+        parsed.append(out)
+    return parsed
+
+
+def tuned_scenario(spec: TuneSpec, values: dict) -> Scenario:
+    name = spec.base.name
+    return spec.base.replace(name=name if name.endswith("-tuned") else f"{name}-tuned", **values)
+
+
+def tune(
+    spec: TuneSpec,
+    out_dir=None,
+    *,
+    steps: int | None = None,
+    dtype=None,
+    progress: bool = False,
+    max_steps: int | None = None,
+    finish: bool = True,
+) -> TuneResult:
+    """Descend the loss from the base scenario's values of ``spec.parameters``.
+
+    With ``out_dir`` the optimiser state is saved after every step (``checkpoint.npz``, with
+    ``history.csv``) and a rerun resumes where it stopped; at the end ``tuned.toml``,
+    ``final_metrics.json`` (the tuned scenario rerun by :func:`simulate`), ``loss_curve.png``
+    and ``before_after.png`` are written. ``max_steps`` stops after that many new steps (to
+    test resumption); ``finish=False`` skips the final rerun and figures.
+    """
+    from .simulation import simulate
+
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    steps = steps or spec.steps
+    u0 = {
+        p.key: jnp.asarray(p.to_unconstrained(v), dtype)
+        for p, v in zip(spec.parameters, spec.start_values().values())
+    }
+    value_and_grad = objective(spec, dtype, seeds=training_seeds(spec), gradient=True)
+    optimizer = make_optimizer(spec)
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    checkpoint = None
+    history: list[dict] = []
+    state = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "tune.toml").write_text(spec.source or "")
+        (out / "base_scenario.toml").write_text(spec.base.to_toml())
+        checkpoint = out / "checkpoint.npz"
+        if checkpoint.exists():
+            state = _load_checkpoint(checkpoint, u0, optimizer)
+            history = [row for row in _read_history(out / "history.csv") if row["step"] <= state[0]]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=state[0] if state else 0, desc="tune", unit="step")
+    new_steps = {"n": 0}
+
+    class _Stop(Exception):
+        pass
+
+    def on_step(step, u, opt_state, lr_scale, value_terms, grads, rejected):
+        value, terms = value_terms
+        grad_norm = float(optax.tree.norm(grads))
+        history.append(_history_row(step, value, terms, _values(spec, u), grad_norm, lr_scale, rejected))
+        if checkpoint is not None:
+            _save_checkpoint(checkpoint, step, u, opt_state, lr_scale, history)
+        if bar is not None:
+            if step > 0:
+                bar.update(1)
+            bar.set_postfix_str(f"loss {float(value):.4g}")
+        if step > 0:
+            new_steps["n"] += 1
+            if max_steps is not None and new_steps["n"] >= max_steps and step < steps:
+                raise _Stop
+
+    try:
+        u, _ = optimize(value_and_grad, u0, optimizer, steps, state=state, on_step=on_step)
+    except _Stop:
+        u = None
+    if bar is not None:
+        bar.close()
+    if u is None:  # interrupted on purpose: the checkpoint holds the state
+        return TuneResult(history, _values(spec, u0), {}, spec.base)
+    start, tuned = _values(spec, u0), _values(spec, u)
+    scenario = tuned_scenario(spec, tuned)
+    result = TuneResult(history, start, tuned, scenario)
+    if spec.holdout:
+        held = objective(spec, dtype, seeds=holdout_seeds(spec))
+        before, _ = held(u0)
+        after, _ = held(u)
+        result.holdout = {
+            "seeds": holdout_seeds(spec),
+            "loss_start": float(before),
+            "loss_tuned": float(after),
+        }
+    if finish:
+        after_run = simulate(scenario, dtype=dtype)
+        result.final_metrics = after_run.metrics
+        if out is not None:
+            from . import plotting
+
+            scenario.save(out / "tuned.toml")
+            summary = {
+                "start": start,
+                "tuned": tuned,
+                "loss_start": history[0]["loss"],
+                "loss_final": history[-1]["loss"],
+                "holdout": result.holdout,
+                "metrics": after_run.metrics,
+            }
+            (out / "final_metrics.json").write_text(json.dumps(after_run.metrics, indent=2) + "\n")
+            (out / "tune_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            plotting.loss_curve(history, out / "loss_curve.png")
+            before_run = simulate(spec.base, dtype=dtype)
+            plotting.before_after(before_run, after_run, out / "before_after.png")
+    return result
+
+
+def summary_lines(result: TuneResult) -> list[str]:
+    h = result.history
+    lines = [
+        f"loss {h[0]['loss']:.4g} -> {h[-1]['loss']:.4g} in {h[-1]['step']} steps "
+        f"(x{h[0]['loss'] / max(h[-1]['loss'], 1e-300):.3g} lower)",
+    ]
+    for key in result.tuned:
+        lines.append(f"  {key}: {result.start[key]} -> {result.tuned[key]}")
+    if result.holdout:
+        lines.append(
+            f"held-out seeds {result.holdout['seeds']}: loss {result.holdout['loss_start']:.4g} -> "
+            f"{result.holdout['loss_tuned']:.4g}"
+        )
+    if result.final_metrics:
+        m = result.final_metrics
+        lines.append(
+            f"tuned rerun: {'completed' if m['completed'] else 'stopped'}; "
+            f"min distance {m['min_distance']:.3g}, "
+            f"inside {m['fraction_inside_final']:.3g}, final min distance {m['final_min_distance']:.3g}, "
+            f"velocity error {m['final_max_velocity_error']:.3g}"
+        )
+    return lines
+
+
+__all__ = [
+    "LossSettings",
+    "Parameter",
+    "TuneSpec",
+    "TuneResult",
+    "make_loss",
+    "parse_tune",
+    "load_tune",
+    "tune",
+]

@@ -1,0 +1,228 @@
+"""The tuner: gradients through the rollout (vs finite differences and forward mode), the
+checkpointed scan, the non-finite guard, descent, resumption and the tune file's errors."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from regionreach_jax import cli
+from regionreach_jax import tune as tune_lib
+
+# η is checked separately: with rho floored near 1 (so rho_min matters) it has no effect.
+GAINS = ["gains.K", "gains.Gamma", "gains.gamma", "gains.alpha0", "gains.beta0", "gains.l[0]"]
+MODS = [
+    "modifications.estimator_kappa",
+    "modifications.rho_min",
+    "modifications.gain_min",
+    "modifications.gain_max",
+    "modifications.projection_width",
+    "modifications.region_margin",
+    "modifications.repulsion_range",
+]
+# Robots start inside each other's sensing range (Δω ≠ 0, so η, ρ_min and R_c matter) and
+# outside the region (so l_1 and the margin matter); every modification is active.
+CLOSE = {
+    "t_final": 0.05,
+    "robots.x0": (
+        0.2 * np.array([[-1, 1], [-1, -1], [1, 1], [1, -1], [-2, 2], [-2, -2], [2, 2], [2, -2]])
+    ).tolist(),
+    "region.reference.offset": [1.5, 0.0],
+    "estimator.z0": [1.5, 0.0],  # the estimate starts at the region: the robots see they are outside
+    "modifications.coupling": "floored",
+    "modifications.rho_min": 0.999,
+    "modifications.gain_law": "projection",
+    "modifications.gain_min": 0.5,
+    "modifications.gain_max": 1.05,
+    "modifications.estimator_kappa": 50.0,
+    "modifications.region_margin": 0.2,
+    "modifications.repulsion_range": 0.7,
+}
+
+
+def _spec(parameters, overrides=CLOSE, checkpoint_every=10, **tables):
+    data = {
+        "base": "paper",
+        "overrides": overrides,
+        "parameters": {k: {} for k in parameters},
+        "loss": {"effort": 1e-4},
+        "options": {"checkpoint_every": checkpoint_every},
+    }
+    data.update(tables)
+    return tune_lib.parse_tune(data)
+
+
+def _start(spec):
+    return {
+        p.key: jnp.asarray(p.to_unconstrained(v), jnp.float64)
+        for p, v in zip(spec.parameters, spec.start_values().values())
+    }
+
+
+@pytest.fixture(scope="module")
+def close_spec():
+    return _spec(GAINS + MODS)
+
+
+def test_gradients_match_central_differences_and_forward_mode(close_spec):
+    spec = close_spec
+    u0 = _start(spec)
+    (value, terms), grads = tune_lib.objective(spec, gradient=True)(u0)
+    assert bool(terms["completed"]) and all(float(terms[t]) > 0 for t in tune_lib.TERMS)
+    forward = tune_lib.objective(spec)
+    h = 1e-6
+    checked = 0
+    for key in u0:
+        for idx in np.ndindex(u0[key].shape):
+            up = dict(u0, **{key: u0[key].at[idx].add(h)})
+            down = dict(u0, **{key: u0[key].at[idx].add(-h)})
+            fd = (float(forward(up)[0]) - float(forward(down)[0])) / (2 * h)
+            g = float(grads[key][idx])
+            assert abs(fd) > 1e-8, f"{key}{idx}: the loss does not depend on it here (test setup)"
+            assert abs(g - fd) <= 1e-5 * abs(fd), (key, idx, g, fd)
+            checked += 1
+    assert checked == len(GAINS) + len(MODS) + 1 + 3  # K has 2 entries, Gamma 4
+    direction = {k: jnp.asarray(np.random.default_rng(0).standard_normal(v.shape)) for k, v in u0.items()}
+    # Forward mode through the same rollout (without the custom_vjp guard, which jvp refuses).
+    plain = tune_lib.objective(spec, jit=False, safe_backward=False)
+    _, tangent = jax.jit(lambda u, d: jax.jvp(lambda u: plain(u)[0], (u,), (d,)))(u0, direction)
+    dot = sum(float(jnp.sum(grads[k] * direction[k])) for k in u0)
+    assert float(tangent) == pytest.approx(dot, rel=1e-9)
+
+
+@pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
+def test_eta_and_sigma_gradients_match_central_differences():
+    # The paper's coupling (so η acts through 1/ρ) and σ-modification of the gain laws.
+    overrides = dict(
+        CLOSE,
+        **{"modifications.coupling": "paper", "modifications.gain_law": "sigma", "modifications.sigma": 2.0},
+    )
+    spec = _spec(["gains.eta", "modifications.sigma"], overrides=overrides)
+    u0 = _start(spec)
+    (_, _), grads = tune_lib.objective(spec, gradient=True)(u0)
+    forward = tune_lib.objective(spec)
+    h = 1e-6
+    for key in u0:
+        fd = float(forward(dict(u0, **{key: u0[key] + h}))[0]) - float(
+            forward(dict(u0, **{key: u0[key] - h}))[0]
+        )
+        fd /= 2 * h
+        assert abs(fd) > 1e-8, key
+        assert float(grads[key]) == pytest.approx(fd, rel=1e-5), key
+
+
+@pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
+def test_checkpointed_and_plain_gradients_agree(close_spec):
+    plain = _spec(GAINS + MODS, checkpoint_every=10_000)  # >= the horizon: one plain scan
+    u0 = _start(close_spec)
+    (v1, _), g1 = tune_lib.objective(close_spec, gradient=True)(u0)
+    (v2, _), g2 = tune_lib.objective(plain, gradient=True)(u0)
+    assert float(v1) == pytest.approx(float(v2), rel=1e-13)
+    for key in g1:
+        np.testing.assert_allclose(g1[key], g2[key], rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
+def test_a_diverging_run_scores_worse_than_any_completed_one_with_finite_gradients():
+    # The literal paper model escapes at t = 1.010 s.
+    spec = _spec(["gains.K", "gains.eta"], overrides={"t_final": 1.05}, checkpoint_every=50)
+    (value, terms), grads = tune_lib.objective(spec, gradient=True)(_start(spec))
+    assert not bool(terms["completed"])
+    assert float(terms["t_stop"]) == pytest.approx(1.009)
+    assert float(value) >= spec.loss.cap  # completed runs score below cap
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+
+
+def test_the_guard_rejects_non_finite_steps_and_halves_the_step():
+    import optax
+
+    # A bowl whose loss is NaN beyond u = 1.5: the first Adam step (size 3, to u = 2) lands there.
+    def value_and_grad(u):
+        x = u["x"]
+        value = jnp.where(x > 1.5, jnp.nan, (x - 1.0) ** 2)
+        return (value, {}), {"x": jnp.where(x > 1.5, jnp.nan, 2 * (x - 1.0))}
+
+    seen = []
+    u, _ = tune_lib.optimize(
+        value_and_grad,
+        {"x": jnp.asarray(-1.0)},
+        optax.adam(3.0),
+        3,
+        on_step=lambda step, u, s, lr, vt, g, rejected: seen.append((step, float(u["x"]), lr, rejected)),
+    )
+    assert seen[1][3] >= 1 and seen[1][2] < 1.0  # step 1 was retried with a smaller step
+    assert all(np.isfinite(x) and x <= 1.5 for _, x, _, _ in seen)
+    with pytest.raises(FloatingPointError, match="starting point"):
+        tune_lib.optimize(value_and_grad, {"x": jnp.asarray(2.0)}, optax.adam(0.1), 1)
+
+
+TUNE_FILE = """
+base = "paper-stabilized"
+[overrides]
+t_final = 0.3
+"gains.K" = [3.0, 3.0]
+"modifications.estimator_kappa" = 20.0
+[parameters]
+"gains.K" = {}
+"modifications.estimator_kappa" = { bounds = [1.0, 1000.0] }
+[loss]
+window = 0.1
+[optimizer]
+learning_rate = 0.5
+steps = 6
+[options]
+checkpoint_every = 50
+"""
+
+
+def test_tuning_lowers_the_loss_and_resumes_the_same_history(tmp_path):
+    path = tmp_path / "tune.toml"
+    path.write_text(TUNE_FILE)
+    spec = tune_lib.load_tune(path)
+    full = tune_lib.tune(spec, tmp_path / "full", finish=False)
+    losses = [row["loss"] for row in full.history]
+    assert len(losses) == 7 and losses[-1] < 0.7 * losses[0]  # measured: 41.5 -> 24.4
+    assert np.polyfit(np.arange(len(losses)), losses, 1)[0] < 0  # downhill on average
+    part = tune_lib.tune(spec, tmp_path / "part", max_steps=3, finish=False)
+    assert [row["step"] for row in part.history] == [0, 1, 2, 3]
+    resumed = tune_lib.tune(spec, tmp_path / "part", finish=False)
+    assert resumed.history == full.history
+    assert (tmp_path / "part" / "history.csv").read_text() == (tmp_path / "full" / "history.csv").read_text()
+
+
+def test_tune_cli_writes_every_output_and_the_tuned_scenario_reruns(tmp_path):
+    path = tmp_path / "tune.toml"
+    path.write_text(TUNE_FILE.replace("steps = 6", "steps = 2"))
+    out = tmp_path / "out"
+    assert cli.main(["tune", str(path), "--out", str(out), "--quiet"]) == 0
+    for name in ("history.csv", "tuned.toml", "final_metrics.json", "loss_curve.png", "before_after.png"):
+        assert (out / name).exists(), name
+    assert cli.main(["simulate", str(out / "tuned.toml"), "--out", str(tmp_path / "rerun"), "--quiet"]) == 0
+    recorded = json.loads((out / "final_metrics.json").read_text())
+    rerun = json.loads((tmp_path / "rerun" / "metrics.json").read_text())
+    assert rerun == recorded
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"parameters": {"gains.bogus": {}}}, "not tunable"),
+        ({"parameters": {}}, "at least one"),
+        ({"parameters": {"gains.K": {"transform": "cube"}}}, "transform"),
+        ({"parameters": {"gains.K": {"bounds": [5.0, 1.0]}}}, "lo < hi"),
+        ({"parameters": {"gains.K": {"bounds": [5.0, 10.0]}}}, "inside bounds"),
+        ({"loss": {"velocity": -1.0}}, "loss.velocity"),
+        ({"loss": {"wieght": 1.0}}, "loss.wieght"),
+        ({"optimizer": {"name": "newton"}}, "optimizer.name"),
+        ({"optimizer": {"steps": 0}}, "optimizer.steps"),
+        ({"base": "nowhere.toml"}, "neither a preset"),
+        ({"extra": 1}, "tune.extra"),
+    ],
+)
+def test_bad_tune_files(change, message):
+    data = {"base": "paper", "parameters": {"gains.K": {}}}
+    data.update(change)
+    with pytest.raises(ValueError, match=message):
+        tune_lib.parse_tune(data)
