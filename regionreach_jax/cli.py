@@ -26,8 +26,17 @@ def _load(args):
 
     if args.file and args.preset:
         raise ValueError("give a scenario FILE or --preset, not both")
-    scenario = load_scenario(args.file) if args.file else preset(args.preset or "paper")
+    options = {}
+    for name in ("num_robots", "seed"):
+        value = getattr(args, name, None)
+        if value is not None:
+            if args.preset != "swarm":
+                raise ValueError(f"--{name.replace('_', '-')} is an option of --preset swarm")
+            options[name] = value
+    scenario = load_scenario(args.file) if args.file else preset(args.preset or "paper", **options)
     overrides = {}
+    if getattr(args, "interactions", None):
+        overrides["options.interactions"] = args.interactions
     if args.t_final is not None:
         overrides["t_final"] = args.t_final
     if args.dt is not None:
@@ -134,6 +143,15 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--out", required=True, help="output folder")
     sim.add_argument("--t-final", type=float, help="override t_final [s]")
     sim.add_argument("--dt", type=float, help="override the RK4 step")
+    sim.add_argument("--num-robots", type=int, help="--preset swarm: number of robots")
+    sim.add_argument(
+        "--seed", type=int, help="--preset swarm: seed of the lattice jitter and the pinned robots"
+    )
+    sim.add_argument(
+        "--interactions",
+        choices=["auto", "all-pairs", "neighbor-list"],
+        help="collision sums over all pairs or a neighbour list (default: the scenario's, auto by N)",
+    )
     _add_run_options(sim)
     sim.set_defaults(func=cmd_simulate)
     sw = sub.add_parser("sweep", help="run a batched sweep of scenarios (resumable)")

@@ -67,3 +67,32 @@ def closest_pairs(x, threshold2):
     """
     s = squared_distances(x)
     return jnp.min(s, axis=(0, 1)), jnp.any(s <= threshold2, axis=1)
+
+
+# ----------------------------------------------------------------------------- neighbour lists
+# The same sums over a fixed-capacity neighbour list (``neighbors.py``): O(N), single runs.
+
+
+def neighbor_forces(x, neighbors, r, R) -> jax.Array:
+    """``Δω_i`` summed over the neighbour slots, ``[N, 2]`` (exact while the list is valid:
+    every pair within ``R`` is in it)."""
+    from .neighbors import neighbor_differences
+
+    diff, _ = neighbor_differences(x, neighbors)  # empty slots: diff = 0, so s = 0 and no force
+    s = jnp.sum(diff**2, axis=-1)
+    return jnp.sum(2.0 * _potential_slope(s, r, R)[..., None] * diff, axis=1)
+
+
+def neighbor_closest_pairs(x, neighbors, threshold2, reach2):
+    """:func:`closest_pairs` over the neighbour slots: exact for ``d^2 < reach2`` (the list's
+    ``(cutoff + skin)^2``); with no pair that close it returns ``reach2``, a lower bound."""
+    from .neighbors import neighbor_differences
+
+    diff, valid = neighbor_differences(x, neighbors)
+    s = jnp.where(valid, jnp.sum(diff**2, axis=-1), jnp.inf)
+    return jnp.minimum(jnp.min(s), reach2), jnp.any(s <= threshold2, axis=1)
+
+
+def forces(x, r, R, neighbors=None) -> jax.Array:
+    """``Δω_i`` for every robot: all pairs, or over ``neighbors`` when given."""
+    return all_pairs_forces(x, r, R) if neighbors is None else neighbor_forces(x, neighbors, r, R)

@@ -31,10 +31,13 @@ import jax.numpy as jnp
 
 from . import collision, regions, robots
 from .graph import Graph, neighbor_sum
+from .neighbors import Capacity, NeighborList
 
 RHO_MODES = ("neighbors", "with_region")
 COUPLINGS = ("paper", "floored", "none")
 GAIN_LAWS = ("paper", "frozen", "projection", "sigma")
+INTERACTIONS = ("auto", "all-pairs", "neighbor-list")
+AUTO_NEIGHBOR_LIST_FROM = 256  # robots: from here on "auto" uses the neighbour list
 
 
 @jax.tree_util.register_dataclass
@@ -158,6 +161,9 @@ class Config:
         ``"floored"`` (``ρ_i`` floored at ``rho_min``) or ``"none"``.
       gain_law: ``"paper"`` (eqs. 17-18), ``"frozen"``, ``"projection"`` or ``"sigma"``.
       dt: RK4 step.   num_steps: steps to ``t_final``.   save_every: steps between saves.
+      interactions: ``"all-pairs"`` (``O(N^2)``, any ensemble) or ``"neighbor-list"`` (``O(N)``,
+        single runs; see ``neighbors.py``).
+      capacity: the neighbour list's static sizes (``interactions = "neighbor-list"`` only).
     """
 
     num_robots: int
@@ -170,6 +176,12 @@ class Config:
     dt: float = 1e-3
     num_steps: int = 30_000
     save_every: int = 10
+    interactions: str = "all-pairs"
+    capacity: Capacity | None = None
+
+    @property
+    def uses_neighbor_list(self) -> bool:
+        return self.interactions == "neighbor-list"
 
     @property
     def model(self) -> robots.RobotModel:
@@ -254,8 +266,10 @@ def closed_loop(cfg: Config):
     members laid out member-minor (vectorised along the members; see ``sweep.py``).
 
     Returns:
-      ``vector_field(t, state, params) -> (rate, aux)`` where ``rate`` is a :class:`State`
-      of time derivatives and ``aux`` an :class:`Aux`.
+      ``vector_field(t, state, params, neighbors=None) -> (rate, aux)`` where ``rate`` is a
+      :class:`State` of time derivatives and ``aux`` an :class:`Aux`; ``neighbors`` (a
+      valid :class:`~regionreach_jax.neighbors.NeighborList`) replaces the all-pairs
+      collision sum by one over the list.
     """
     model = cfg.model
     if cfg.rho_mode not in RHO_MODES:
@@ -263,7 +277,7 @@ def closed_loop(cfg: Config):
     if cfg.coupling not in COUPLINGS or cfg.gain_law not in GAIN_LAWS:
         raise ValueError(f"coupling must be one of {COUPLINGS} and gain_law one of {GAIN_LAWS}")
 
-    def vector_field(t, state: State, params: Params):
+    def vector_field(t, state: State, params: Params, neighbors: NeighborList | None = None):
         x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
         graph = params.graph
         pin = graph.pin
@@ -278,7 +292,7 @@ def closed_loop(cfg: Config):
         # Controller margins (metrics always use the true region, r and R).
         repulsion = jnp.where(mods.repulsion_range > 0, mods.repulsion_range, params.R)
         aimed = dataclasses.replace(params.region, size=params.region.size - mods.region_margin)
-        d_omega = collision.all_pairs_forces(state.x, params.r, repulsion)
+        d_omega = collision.forces(state.x, params.r, repulsion, neighbors)
         d_xi, d_xi_rate = regions.attraction(cfg.shapes, aimed, state.x, state.z, state.v, state.w)
 
         # [C8]: (1/ρ) Δω is 0 wherever Δω is 0, so an overflowing exp(η I) cannot make 0 * inf.

@@ -110,7 +110,35 @@ def _as_edges(i, j, weight) -> np.ndarray:
     return np.stack([i, np.asarray(j, dtype=np.float64), np.broadcast_to(weight, i.shape)], axis=1)
 
 
+def knn_edges(positions, k: int, weight: float = 1.0) -> np.ndarray:
+    """Each robot joined to its ``k`` nearest robots at ``positions [N, 2]``, symmetrised (an
+    edge if either end picks the other); ``O(N log N)`` with a k-d tree."""
+    from scipy.spatial import cKDTree
+
+    positions = np.asarray(positions, float)
+    n = len(positions)
+    k = min(int(k), n - 1)
+    if k < 1:
+        return _as_edges([], [], weight)
+    _, nearest = cKDTree(positions).query(positions, k=k + 1)
+    i = np.repeat(np.arange(n), k)
+    j = nearest[:, 1:].reshape(-1)
+    pairs = np.unique(np.stack([np.minimum(i, j), np.maximum(i, j)], axis=1), axis=0)
+    return _as_edges(pairs[:, 0], pairs[:, 1], weight)
+
+
+def geometric_edges(positions, radius: float, weight: float = 1.0) -> np.ndarray:
+    """Every pair of robots closer than ``radius`` at ``positions [N, 2]`` (random geometric
+    graph); ``O(N log N + E)`` with a k-d tree."""
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(np.asarray(positions, float)).query_pairs(radius, output_type="ndarray")
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs.reshape(0, 2)
+    return _as_edges(pairs[:, 0], pairs[:, 1], weight)
+
+
 BUILDERS = {"ring": ring_edges, "path": path_edges, "complete": complete_edges, "star": star_edges}
+POSITION_BUILDERS = {"knn": knn_edges, "geometric": geometric_edges}  # built from x0 at t = 0
 
 
 # ----------------------------------------------------------------------------- validation

@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from . import collision, regions
+from . import neighbors as nbr
 from .controller import STATE_FIELDS, Config, Params, State, closed_loop, initial_state
 
 RUNNING, BARRIER_CROSSED, DIVERGED = 0, 1, 2
@@ -92,6 +93,27 @@ class Monitors:
 class Carry:
     state: State
     monitors: Monitors
+    neighbors: nbr.NeighborList | None = None  # interactions = "neighbor-list" only
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def rebuild_neighbors(params: Params, carry: Carry, *, cfg: Config) -> Carry:
+    """``carry`` with its neighbour list rebuilt at its positions with ``cfg.capacity``."""
+    fresh = nbr.build(carry.state.x, interaction_cutoff(params), cfg.capacity, carry.neighbors.builds)
+    return dataclasses.replace(carry, neighbors=fresh)
+
+
+def interaction_cutoff(params: Params):
+    """The collision term's range: ``R``, or ``R_c`` when the repulsion-range modification is on."""
+    return jnp.where(params.mods.repulsion_range > 0, params.mods.repulsion_range, params.R)
+
+
+def closest(cfg: Config, params: Params, x, neighbors):
+    """:func:`collision.closest_pairs` over all pairs or over the neighbour list."""
+    if neighbors is None:
+        return collision.closest_pairs(x, params.r**2)
+    reach = interaction_cutoff(params) + cfg.capacity.skin
+    return collision.neighbor_closest_pairs(x, neighbors, params.r**2, reach**2)
 
 
 def all_inside(cfg: Config, params: Params, x, t) -> jax.Array:
@@ -116,7 +138,12 @@ def init_carry(cfg: Config, params: Params) -> Carry:
     state = initial_state(params)
     dtype = state.x.dtype
     batch = batch_shape(params)
-    min_dist2, _ = collision.closest_pairs(state.x, params.r**2)
+    neighbors = None
+    if cfg.uses_neighbor_list:
+        if batch:
+            raise ValueError("interactions = 'neighbor-list' runs one scenario at a time (no ensemble axes)")
+        neighbors = nbr.build(state.x, interaction_cutoff(params), cfg.capacity)
+    min_dist2, _ = closest(cfg, params, state.x, neighbors)
     inside = all_inside(cfg, params, state.x, jnp.zeros(batch, dtype))
     fields = len(STATE_FIELDS)
     monitors = Monitors(
@@ -133,7 +160,7 @@ def init_carry(cfg: Config, params: Params) -> Carry:
         inside_since=jnp.where(inside, 0.0, jnp.nan).astype(dtype),
         steps_done=jnp.zeros(batch, jnp.int32),
     )
-    return Carry(state, monitors)
+    return Carry(state, monitors, neighbors)
 
 
 def _bad_entries(state: State, threshold, num_batch: int):
@@ -161,18 +188,23 @@ def _field_magnitudes(state: State, num_batch: int) -> jax.Array:
 
 def make_step(cfg: Config):
     """One guarded RK4 step: ``step(params, carry) -> carry``."""
-    rk4_step = rk4(closed_loop(cfg), cfg.dt)
+    field = closed_loop(cfg)
+    rk4_step = rk4(lambda t, y, args: field(t, y, *args), cfg.dt)
 
     def step(params: Params, carry: Carry) -> Carry:
-        state, mon = carry.state, carry.monitors
+        state, mon, neighbors = carry.state, carry.monitors, carry.neighbors
         k = mon.steps_done
         num_batch = len(batch_shape(params))
         dtype = state.x.dtype
         t = k.astype(dtype) * cfg.dt
         active = (mon.status == RUNNING) & (k < cfg.num_steps)
+        if neighbors is not None:
+            neighbors = nbr.update(
+                neighbors, state.x, state.v, cfg.dt, interaction_cutoff(params), cfg.capacity
+            )
 
-        new, aux = rk4_step(t, state, params)
-        d2, close = collision.closest_pairs(new.x, params.r**2)
+        new, aux = rk4_step(t, state, (params, neighbors))
+        d2, close = closest(cfg, params, new.x, neighbors)
         field_bad, robot_bad = _bad_entries(new, params.divergence_threshold, num_batch)
         diverged = jnp.any(field_bad, axis=0)
         barrier = ~diverged & (d2 <= params.r**2)
@@ -199,7 +231,7 @@ def make_step(cfg: Config):
             inside_since=mon.inside_since,
             steps_done=jnp.where(accept, k + 1, k),
         )
-        return Carry(state, mon)
+        return Carry(state, mon, neighbors)
 
     return step
 
@@ -219,7 +251,7 @@ def make_block(cfg: Config):
         inside = all_inside(cfg, params, carry.state.x, t)
         since = jnp.where(inside, jnp.where(jnp.isnan(mon.inside_since), t, mon.inside_since), jnp.nan)
         mon = dataclasses.replace(mon, inside_since=jnp.where(advanced, since, mon.inside_since))
-        return Carry(carry.state, mon)
+        return Carry(carry.state, mon, carry.neighbors)
 
     return block
 

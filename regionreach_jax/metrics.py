@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import collision, regions
+from . import integrate, regions
 from .controller import STATE_FIELDS, Config, Params
 from .integrate import BARRIER_CROSSED, DIVERGED, RUNNING, STATUS_NAMES, Carry
 
@@ -58,7 +58,7 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
     t_end = mon.steps_done.astype(dtype) * cfg.dt
     x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t_end)
     f = regions.constraint_values(cfg.shapes, params.region, state.x, x0)  # [K, N, *B]
-    final_d2, _ = collision.closest_pairs(state.x, params.r**2)
+    final_d2, _ = integrate.closest(cfg, params, state.x, carry.neighbors)
     velocity_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=1))  # [N, *B]
     completed = (mon.status == RUNNING) & (mon.steps_done == cfg.num_steps)
     nan = jnp.array(jnp.nan, dtype)

@@ -26,7 +26,17 @@ import tomli_w
 
 from . import graph as graph_lib
 from . import regions, robots
-from .controller import COUPLINGS, GAIN_LAWS, RHO_MODES, Config, InitialConditions, Modifications, Params
+from .controller import (
+    AUTO_NEIGHBOR_LIST_FROM,
+    COUPLINGS,
+    GAIN_LAWS,
+    INTERACTIONS,
+    RHO_MODES,
+    Config,
+    InitialConditions,
+    Modifications,
+    Params,
+)
 
 PAPER_X0 = [
     [-1.0, 1.0],
@@ -41,7 +51,7 @@ PAPER_X0 = [
 # [C5]: the paper lists four initial velocities for eight robots; the list repeats.
 PAPER_V0 = [[0.0, -2.0], [0.0, 2.0], [0.0, -2.0], [0.0, 2.0]] * 2
 
-GRAPH_KINDS = ("ring", "path", "complete", "star", "edges")
+GRAPH_KINDS = ("ring", "path", "complete", "star", "knn", "geometric", "edges")
 
 MODIFICATION_NUMBERS = (
     "estimator_kappa",
@@ -198,6 +208,15 @@ def resolve(data: dict) -> dict:
         g["weight"] = gr.number("weight", 1.0, positive=True)
         if gr.has("edges"):
             raise ValueError(f"graph.edges: only used with kind = 'edges', not {kind!r}")
+    if kind == "knn":
+        g["k"] = int(gr.number("k", 6, positive=True, integer=True))
+    elif kind == "geometric":
+        if not gr.has("radius"):
+            raise ValueError("graph.radius: kind = 'geometric' needs the connection radius")
+        g["radius"] = gr.number("radius", None, positive=True)
+    for extra in ("k", "radius"):
+        if extra not in g and gr.has(extra):
+            raise ValueError(f"graph.{extra}: only used with kind = {'knn' if extra == 'k' else 'geometric'}")
     pinned = gr.raw("pinned", [0])
     if not isinstance(pinned, list) or not all(
         isinstance(k, int) and not isinstance(k, bool) for k in pinned
@@ -280,6 +299,8 @@ def resolve(data: dict) -> dict:
     out["options"] = {
         "rho_mode": opt.string("rho_mode", "neighbors", RHO_MODES),
         "divergence_threshold": opt.number("divergence_threshold", 1e8, positive=True),
+        "interactions": opt.string("interactions", "auto", INTERACTIONS),
+        "skin": opt.number("skin", 0.0, nonnegative=True),
     }
     opt.finish()
 
@@ -323,9 +344,15 @@ def resolve(data: dict) -> dict:
 
 
 def _check_initial_separation(x0: np.ndarray, r: float) -> None:
-    diff = x0[:, None, :] - x0[None, :, :]
-    d = np.sqrt(np.sum(diff**2, axis=-1)) + np.diag(np.full(len(x0), np.inf))
-    i, j = np.unravel_index(np.argmin(d), d.shape)
+    """The closest pair must be farther apart than r (a k-d tree: O(N log N))."""
+    from scipy.spatial import cKDTree
+
+    if len(x0) < 2:
+        return
+    d_nn, j_nn = cKDTree(x0).query(x0, k=2)
+    i = int(np.argmin(d_nn[:, 1]))
+    j = int(j_nn[i, 1])
+    d = {(i, j): d_nn[i, 1]}
     if d[i, j] <= r:
         raise ValueError(
             f"robots.x0: robots {min(i, j)} and {max(i, j)} start {d[i, j]:.6g} apart, "
@@ -336,7 +363,14 @@ def _check_initial_separation(x0: np.ndarray, r: float) -> None:
 def _graph_from_resolved(data: dict, dtype=None) -> graph_lib.Graph:
     g = data["graph"]
     n = len(data["robots"]["x0"])
-    edges = np.asarray(g["edges"]) if g["kind"] == "edges" else graph_lib.BUILDERS[g["kind"]](n, g["weight"])
+    if g["kind"] == "edges":
+        edges = np.asarray(g["edges"])
+    elif g["kind"] == "knn":
+        edges = graph_lib.knn_edges(data["robots"]["x0"], g["k"], g["weight"])
+    elif g["kind"] == "geometric":
+        edges = graph_lib.geometric_edges(data["robots"]["x0"], g["radius"], g["weight"])
+    else:
+        edges = graph_lib.BUILDERS[g["kind"]](n, g["weight"])
     pin = np.zeros(n)
     pin[g["pinned"]] = g["pin_weight"]
     return graph_lib.make_graph(n, edges, pin, dtype=dtype, field="graph")
@@ -372,9 +406,32 @@ class Scenario:
             set_dotted(data, key, value)
         return Scenario.from_dict(data)
 
-    def config(self) -> Config:
+    @property
+    def interactions(self) -> str:
+        """``options.interactions`` resolved: ``auto`` is all pairs up to
+        ``AUTO_NEIGHBOR_LIST_FROM - 1`` robots, the neighbour list from there on."""
+        choice = self.data["options"]["interactions"]
+        if choice == "auto":
+            return "neighbor-list" if self.num_robots >= AUTO_NEIGHBOR_LIST_FROM else "all-pairs"
+        return choice
+
+    def capacity(self):
+        """The neighbour list's initial capacities (from ``x0``, the cutoff and the skin)."""
+        from .neighbors import initial_capacity
+
+        d = self.data
+        cutoff = d["modifications"]["repulsion_range"] or d["collision"]["R"]
+        skin = d["options"]["skin"] or 0.25 * cutoff
+        return initial_capacity(np.asarray(d["robots"]["x0"], float), cutoff, skin)
+
+    def config(self, capacity=None) -> Config:
+        """The static configuration; ``capacity`` overrides the neighbour list's sizes (after
+        an overflow)."""
         d = self.data
         constraints = d["region"].get("constraints", [d["region"]])
+        interactions = self.interactions
+        if interactions == "neighbor-list" and capacity is None:
+            capacity = self.capacity()
         return Config(
             num_robots=self.num_robots,
             robot_model=d["robots"]["model"],
@@ -386,6 +443,8 @@ class Scenario:
             dt=d["dt"],
             num_steps=int(round(d["t_final"] / d["dt"])),
             save_every=d["save_every"],
+            interactions=interactions,
+            capacity=capacity if interactions == "neighbor-list" else None,
         )
 
     def params(self, dtype=None) -> Params:
@@ -487,12 +546,26 @@ def _paper_stabilized() -> dict:
     }
 
 
-PRESETS = {"paper": dict, "paper-stabilized": _paper_stabilized}
+def _swarm(**options) -> dict:
+    from .swarm import swarm_data
+
+    return swarm_data(**options)
 
 
-def preset(name: str) -> Scenario:
+PRESETS = {"paper": dict, "paper-stabilized": _paper_stabilized, "swarm": _swarm}
+PRESET_OPTIONS = {"swarm": ("num_robots", "seed", "spacing", "jitter", "k", "pinned_fraction", "t_final")}
+
+
+def preset(name: str, **options) -> Scenario:
     """A built-in scenario: ``paper`` is the paper's Section 3 example, ``paper-stabilized``
-    the same with the modifications that make it meet the paper's claims."""
+    the same with the modifications that make it meet the paper's claims, ``swarm`` a large
+    swarm (options ``num_robots``, ``seed``, ...; see :mod:`regionreach_jax.swarm`)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
-    return Scenario.from_dict(PRESETS[name]())
+    allowed = PRESET_OPTIONS.get(name, ())
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise ValueError(
+            f"preset {name!r} takes no option {unknown[0]!r} (it takes: {list(allowed) or 'none'})"
+        )
+    return Scenario.from_dict(PRESETS[name](**options))

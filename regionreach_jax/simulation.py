@@ -81,7 +81,7 @@ class Result:
         return out
 
 
-def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Result:
+def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity=None) -> Result:
     """Run one scenario to ``t_final`` (or to its first event).
 
     Args:
@@ -90,6 +90,9 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
       dtype: float dtype of the state; default JAX's default float (float64 when
         ``jax_enable_x64`` is on, as the CLI sets it).
       progress: show a progress bar.
+      capacity: initial neighbour-list capacities (``interactions = "neighbor-list"``; default
+        sized from ``x0``). An overflow enlarges them and redoes the segment, so the result does
+        not depend on this, only the cost does.
 
     Returns:
       A :class:`Result`. Events (barrier crossed, divergence) do not raise: they are in
@@ -98,7 +101,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
-    cfg = scenario.config()
+    cfg = scenario.config(capacity)
     params = scenario.params(dtype)
     total_blocks = integrate.num_blocks(cfg)
     segments = min(_TARGET_SEGMENTS, total_blocks)
@@ -107,8 +110,14 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry, cfg.dt))]
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
-    for _ in range(-(-total_blocks // blocks)):
+    while int(carry.monitors.steps_done) < cfg.num_steps:
+        start = carry
         carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks)
+        while carry.neighbors is not None and bool(carry.neighbors.overflow):
+            # A capacity was too small: enlarge it and redo the segment (no pair is dropped).
+            cfg = scenario.config(capacity=cfg.capacity.grown())
+            start = integrate.rebuild_neighbors(params, start, cfg=cfg)
+            carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks)
         rows.append(jax.tree.map(np.asarray, seg_rows))
         status = int(carry.monitors.status)
         now = float(carry.monitors.steps_done) * cfg.dt
@@ -116,7 +125,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False) -> Resul
             bar.update(now - done_time)
             bar.set_postfix_str(integrate.STATUS_NAMES[status] if status else "running")
         done_time = now
-        if status != integrate.RUNNING or int(carry.monitors.steps_done) >= cfg.num_steps:
+        if status != integrate.RUNNING:
             break
     if bar is not None:
         bar.close()
@@ -263,7 +272,16 @@ __all__ = ["Result", "Claim", "simulate", "fig1_claims", "theorem_condition", "s
 @functools.partial(jax.jit, static_argnames="cfg")
 def _controls_along(params: Params, t, states, *, cfg: Config):
     field = closed_loop(cfg)
-    return jax.vmap(lambda ti, si: field(ti, si, params)[1])(t, states)
+
+    def controls(ti, si):
+        neighbors = None
+        if cfg.uses_neighbor_list:  # a fresh list per row (memory O(N) per row: lax.map)
+            neighbors = integrate.nbr.build(si.x, integrate.interaction_cutoff(params), cfg.capacity)
+        return field(ti, si, params, neighbors)[1]
+
+    if cfg.uses_neighbor_list:
+        return jax.lax.map(lambda a: controls(*a), (t, states))
+    return jax.vmap(controls)(t, states)
 
 
 def control_inputs(result: Result) -> np.ndarray:

@@ -356,6 +356,11 @@ def sweep(
     """
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     cfg = spec.base.config()
+    if cfg.uses_neighbor_list:
+        raise ValueError(
+            "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
+            f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
+        )
     devices = len(jax.local_devices())
     chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, devices)
     if chunk < 1:

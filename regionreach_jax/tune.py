@@ -185,6 +185,10 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
     ``completed`` and ``t_stop``). ``checkpoint_every``: steps per ``jax.checkpoint``-ed
     chunk of the nested scan (``None``: a plain scan that stores every step).
     ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``)."""
+    if cfg.uses_neighbor_list:
+        raise ValueError(
+            "options.interactions: the tuner differentiates all-pairs runs; set it to 'all-pairs'"
+        )
     field = closed_loop(cfg)
     step = rk4(field, cfg.dt)
     if safe_backward:
