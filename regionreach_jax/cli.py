@@ -118,6 +118,22 @@ def cmd_tune(args) -> int:
     return 0
 
 
+BENCHMARKS = ("scaling", "sweep_throughput", "gradient_cost", "single_run")
+
+
+def cmd_bench(args, extra) -> int:
+    """Run a script of the checkout's ``benchmarks/`` folder (they are not installed)."""
+    import subprocess
+
+    script = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / f"{args.name}.py"
+    if not script.exists():
+        raise ValueError(f"{script} not found: `regionreach bench` runs from a source checkout")
+    command = [sys.executable, str(script), *extra]
+    if args.json:
+        command += ["--json", args.json]
+    return subprocess.call(command)
+
+
 def cmd_report(args) -> int:
     _use_all_cores()
     _enable_dtype(False)
@@ -173,6 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("--steps", type=int, help="optimiser steps (default: the file's optimizer.steps)")
     _add_run_options(tu)
     tu.set_defaults(func=cmd_tune)
+    be = sub.add_parser("bench", help="run a benchmark of benchmarks/ (further options go to the script)")
+    be.add_argument("name", choices=BENCHMARKS)
+    be.add_argument("--json", help="also write the figures as JSON")
+    be.set_defaults(func=cmd_bench)
     rep = sub.add_parser("report", help="regenerate a report (reproduction: docs/REPRODUCTION.md)")
     rep.add_argument("name", choices=["reproduction"], help="which report")
     rep.add_argument("--out", required=True, help="folder for the markdown, figures and JSON (e.g. docs/)")
@@ -184,9 +204,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    args, extra = build_parser().parse_known_args(argv)
+    if extra and args.func is not cmd_bench:
+        build_parser().parse_args(argv)  # reports the unknown arguments and exits
     try:
-        return args.func(args)
+        return args.func(args, extra) if args.func is cmd_bench else args.func(args)
     except (ValueError, FileNotFoundError) as err:
         print(f"regionreach: error: {err}", file=sys.stderr)
         return 2

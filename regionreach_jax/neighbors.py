@@ -81,13 +81,14 @@ def initial_capacity(x0, cutoff: float, skin: float | None = None) -> Capacity:
     cell = max(reach, extent / grid * (1 + 1e-9)) if extent > 0 else reach
     ij = np.clip(np.floor((x0 - x0.min(0)) / cell), 0, grid - 1).astype(int)
     counts = np.bincount(ij[:, 0] * grid + ij[:, 1], minlength=grid * grid)
-    cell_capacity = int(max(4, 2 * counts.max()))
+    cell_capacity = int(max(4, math.ceil(1.5 * counts.max()) + 1))
     found = 0
     if n > 1:
         from scipy.spatial import cKDTree
 
         found = max(len(p) for p in cKDTree(x0).query_ball_point(x0, reach)) - 1  # minus itself
-    max_neighbors = int(max(8, 2 * found))  # headroom: the swarm may contract
+    # Headroom for a contracting swarm; an overflow reallocates, so this only sets the cost.
+    max_neighbors = int(max(8, math.ceil(1.25 * found) + 2))
     return Capacity(grid=grid, cell_capacity=cell_capacity, max_neighbors=max_neighbors, skin=skin)
 
 

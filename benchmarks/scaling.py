@@ -1,0 +1,254 @@
+"""Scaling with the number of robots: time per RK4 step of the ``swarm`` preset, all pairs vs
+the neighbour list, float32 and float64, each case in its own process (its own peak memory).
+
+    python benchmarks/scaling.py [--sizes 8 64 512 4096 32768 131072] [--steps 200]
+                                 [--json PATH] [--plot PATH]
+    regionreach bench scaling [--json PATH]          (the same)
+
+All pairs is run up to ``--max-all-pairs`` robots (its N^2 arrays; above 512 robots over
+``--big-steps`` steps and one timed run, since a step then takes about a second). The fitted exponent is
+the slope of log(time per step) against log(N) for the neighbour list over 4096..131072.
+The reference line is jax-md's neighbour-list soft-sphere force per particle on the same
+machine, measured when jax-md is importable (``pip install jax-md``; it is not a dependency)
+or by the interpreter given with ``--jaxmd-python``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import pathlib
+import resource
+import subprocess
+import sys
+import time
+
+
+def run_case(n: int, interactions: str, dtype_name: str, steps: int, repeats: int = 2) -> dict:
+    import jax
+
+    if dtype_name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import regionreach_jax as rr
+    from regionreach_jax import integrate
+
+    dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
+    t0 = time.perf_counter()
+    scenario = rr.preset("swarm", num_robots=n).replace(
+        t_final=steps * 1e-3, save_every=steps, **{"options.interactions": interactions}
+    )
+    cfg, params = scenario.config(), scenario.params(dtype)
+    setup = time.perf_counter() - t0
+
+    carry0 = integrate.start(params, cfg=cfg)
+    t0 = time.perf_counter()
+    # Ahead-of-time compile, timed on its own (run_segment's static arguments are bound here).
+    compiled = integrate.run_segment.lower(params, carry0, cfg=cfg, blocks=1, save=False).compile()
+    compile_s = time.perf_counter() - t0
+    best = math.inf
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        carry, _ = compiled(params, carry0)
+        jax.block_until_ready(carry)
+        best = min(best, time.perf_counter() - t0)
+    overflow = bool(carry.neighbors.overflow) if carry.neighbors is not None else False
+    return {
+        "N": n,
+        "interactions": interactions,
+        "dtype": dtype_name,
+        "steps": steps,
+        "us_per_step": 1e6 * best / steps,
+        "us_per_robot_step": 1e6 * best / steps / n,
+        "compile_s": compile_s,
+        "setup_s": setup,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "status": int(carry.monitors.status),
+        "overflow": overflow,
+    }
+
+
+def run_jaxmd(dtype_name: str = "float32", n: int = 32768, steps: int = 50) -> dict:
+    """jax-md's neighbour-list soft-sphere force at the swarm's density, per particle."""
+    import jax
+
+    if dtype_name == "float64":
+        jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+    from jax_md import energy, partition, space
+
+    spacing = 0.84
+    side = math.ceil(math.sqrt(n))
+    box = side * spacing
+    key = jax.random.PRNGKey(0)
+    grid = np.stack(np.divmod(np.arange(n), side), axis=1) * spacing
+    x = jnp.asarray(
+        grid + np.asarray(jax.random.uniform(key, (n, 2), minval=-0.1, maxval=0.1)) + 0.5 * spacing
+    )
+    displacement, _ = space.periodic(box)
+    neighbor_fn, energy_fn = energy.soft_sphere_neighbor_list(
+        displacement,
+        box,
+        sigma=0.7,
+        format=partition.NeighborListFormat.Dense,  # cutoff sigma = R_c
+    )
+    force_fn = jax.jit(lambda x, nbrs: -jax.grad(energy_fn)(x, neighbor=nbrs))
+    nbrs = neighbor_fn.allocate(x)
+    jax.block_until_ready(force_fn(x, nbrs))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        f = force_fn(x, nbrs)
+    jax.block_until_ready(f)
+    return {"N": n, "dtype": dtype_name, "us_per_particle": 1e6 * (time.perf_counter() - t0) / steps / n}
+
+
+def _child(args_list: list[str], python: str = sys.executable) -> dict | None:
+    done = subprocess.run([python, __file__, *args_list], capture_output=True, text=True)
+    if done.returncode != 0:
+        print(f"  failed: {done.stderr.strip().splitlines()[-1:]}", file=sys.stderr)
+        return None
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="float64"):
+    import numpy as np
+
+    pts = [
+        (r["N"], r["us_per_step"])
+        for r in rows
+        if r and r["interactions"] == interactions and r["dtype"] == dtype and lo <= r["N"] <= hi
+    ]
+    if len(pts) < 2:
+        return None
+    n, t = np.log(np.array(pts, float)).T
+    return float(np.polyfit(n, t, 1)[0])
+
+
+def plot(rows, path, exponent):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for interactions, marker in (("all-pairs", "s"), ("neighbor-list", "o")):
+        for dtype, ls in (("float64", "-"), ("float32", "--")):
+            pts = sorted(
+                (r["N"], r["us_per_step"])
+                for r in rows
+                if r and r["interactions"] == interactions and r["dtype"] == dtype
+            )
+            if pts:
+                ax.loglog(*zip(*pts), marker=marker, ls=ls, label=f"{interactions}, {dtype}")
+    ax.set_xlabel("robots N")
+    ax.set_ylabel("µs per RK4 step")
+    title = "swarm preset, time per step"
+    if exponent is not None:
+        title += f" (neighbour list, float64: N^{exponent:.2f} over 4096..131072)"
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[8, 64, 512, 4096, 32768, 131072])
+    parser.add_argument("--steps", type=int, default=200)
+    parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--max-all-pairs", type=int, default=4096)
+    parser.add_argument(
+        "--big-steps",
+        type=int,
+        default=20,
+        help="steps (and one timed run) for all-pairs cases above 512 robots",
+    )
+    parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--plot", type=pathlib.Path, default=pathlib.Path("benchmarks/scaling.png"))
+    parser.add_argument("--jaxmd-python", help="a Python with jax-md installed, for the reference line")
+    parser.add_argument("--case", nargs=3, help=argparse.SUPPRESS)  # child: N INTERACTIONS DTYPE
+    parser.add_argument("--jaxmd-case", help=argparse.SUPPRESS)  # child: DTYPE
+    args = parser.parse_args(argv)
+    if args.case:
+        big = args.case[1] == "all-pairs" and int(args.case[0]) > 512
+        steps, repeats = (args.big_steps, 1) if big else (args.steps, 2)
+        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], steps, repeats)))
+        return {}
+    if args.jaxmd_case:
+        print(json.dumps(run_jaxmd(args.jaxmd_case)))
+        return {}
+    rows = []
+    print(f"swarm preset, {args.steps} RK4 steps per case")
+    head = f"{'N':>8}{'interactions':>15}{'dtype':>9}{'us/step':>12}{'us/robot-step':>15}"
+    print(head + f"{'compile s':>11}{'peak MB':>9}")
+    for n in args.sizes:
+        for interactions in ("all-pairs", "neighbor-list"):
+            if interactions == "all-pairs" and n > args.max_all_pairs:
+                continue
+            for dtype in args.dtypes:
+                row = _child(
+                    [
+                        "--case",
+                        str(n),
+                        interactions,
+                        dtype,
+                        "--steps",
+                        str(args.steps),
+                        "--big-steps",
+                        str(args.big_steps),
+                    ]
+                )
+                if row is None:
+                    continue
+                rows.append(row)
+                print(
+                    f"{n:>8}{interactions:>15}{dtype:>9}{row['us_per_step']:>12.1f}{row['us_per_robot_step']:>15.3f}"
+                    f"{row['compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
+                    + ("  OVERFLOW" if row["overflow"] else "")
+                )
+    exponent = fit_exponent(rows)
+    exponent32 = fit_exponent(rows, dtype="float32")
+    jaxmd = {}
+    python = sys.executable
+    try:
+        import jax_md  # noqa: F401
+    except ImportError:
+        python = args.jaxmd_python
+    if python:
+        for dtype in args.dtypes:
+            row = _child(["--jaxmd-case", dtype], python=python)
+            if row:
+                jaxmd[dtype] = row["us_per_particle"]
+    print(f"fitted exponent (neighbour list, 4096..131072): float64 {exponent}, float32 {exponent32}")
+    for dtype, cost in jaxmd.items():
+        ours = [
+            r
+            for r in rows
+            if r["N"] == max(args.sizes) and r["interactions"] == "neighbor-list" and r["dtype"] == dtype
+        ]
+        ratio = f", ours at N = {max(args.sizes)}: {ours[0]['us_per_robot_step'] / cost:.1f}x" if ours else ""
+        print(f"jax-md neighbour-list force ({dtype}): {cost:.3f} us per particle{ratio}")
+    if not jaxmd:
+        print("jax-md not importable: reference line skipped (pip install jax-md, or --jaxmd-python)")
+    result = {
+        "rows": rows,
+        "exponent_4096_131072": exponent,
+        "exponent_4096_131072_float32": exponent32,
+        "jaxmd_us_per_particle": jaxmd.get("float64", jaxmd.get("float32")),
+        "jaxmd_us_per_particle_by_dtype": jaxmd or None,
+    }
+    if args.plot:
+        plot(rows, args.plot, exponent)
+        print(f"wrote {args.plot}")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    main()
