@@ -31,6 +31,13 @@ def _pairwise_distances(x):
     return np.linalg.norm(x[:, i] - x[:, j], axis=-1)
 
 
+def _nearest_neighbor_distances(x):
+    """``[T, N]`` distance from each robot to its nearest other robot, per saved row."""
+    from scipy.spatial import cKDTree
+
+    return np.stack([cKDTree(row).query(row, k=2)[0][:, 1] for row in np.asarray(x)])
+
+
 def _mark_event(ax, result):
     m = result.metrics
     if m["event_time"] is not None:
@@ -70,18 +77,27 @@ def fig1(result, path=None, title=None):
         ax.legend(fontsize=7, loc="best")
 
     ax = axes[0, 1]
-    # Keep the figure's cost O(N) for big swarms: distances among a sample of robots.
-    sample = (
-        x if n * (n - 1) // 2 <= _MAX_DISTANCE_PAIRS else x[:, np.linspace(0, n - 1, _MAX_PATHS).astype(int)]
-    )
-    d = _pairwise_distances(sample)
-    pairs = range(d.shape[1])
-    if len(pairs) <= _MAX_PAIRS:
-        ax.semilogy(t, d, lw=0.8)
-    elif len(pairs):
-        ax.semilogy(t, d.min(-1), color="k", lw=1.2, label="min over pairs")
+    if n * (n - 1) // 2 <= _MAX_DISTANCE_PAIRS:
+        d = _pairwise_distances(x)
+        if d.shape[1] <= _MAX_PAIRS:
+            ax.semilogy(t, d, lw=0.8)
+        elif d.shape[1]:
+            ax.semilogy(t, d.min(-1), color="k", lw=1.2, label="min over pairs")
+            ax.fill_between(
+                t, np.percentile(d, 1, -1), np.percentile(d, 50, -1), alpha=0.3, label="1-50th percentile"
+            )
+            ax.legend(fontsize=8)
+    else:
+        # Big swarms: every robot's nearest-neighbour distance per row (k-d tree, O(N log N));
+        # its minimum over robots is the minimum pairwise distance.
+        nearest = _nearest_neighbor_distances(x)
+        ax.semilogy(t, nearest.min(-1), color="k", lw=1.2, label="min over robots (= min pairwise)")
         ax.fill_between(
-            t, np.percentile(d, 1, -1), np.percentile(d, 50, -1), alpha=0.3, label="1-50th percentile"
+            t,
+            np.percentile(nearest, 1, -1),
+            np.percentile(nearest, 50, -1),
+            alpha=0.3,
+            label="nearest-neighbour distance, 1-50th percentile",
         )
         ax.legend(fontsize=8)
     ax.axhline(r, color="crimson", lw=1.2, label="r")

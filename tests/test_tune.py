@@ -226,3 +226,22 @@ def test_bad_tune_files(change, message):
     data.update(change)
     with pytest.raises(ValueError, match=message):
         tune_lib.parse_tune(data)
+
+
+@pytest.mark.slow  # a vmapped gradient compile (~60 s on 2 cores)
+def test_robust_loss_is_the_mean_over_seeded_perturbations(tmp_path):
+    data = {
+        "base": "paper-stabilized",
+        "overrides": {"t_final": 0.1},
+        "parameters": {"gains.K": {}},
+        "robust": {"perturbations": 2, "holdout": 1, "x_scale": 0.05, "v_scale": 0.05},
+        "optimizer": {"steps": 1},
+        "options": {"checkpoint_every": 50},
+    }
+    spec = tune_lib.parse_tune(data)
+    u0 = _start(spec)
+    mean, _ = tune_lib.objective(spec, seeds=[0, 1])(u0)
+    singles = [float(tune_lib.objective(spec, seeds=[s])(u0)[0]) for s in (0, 1)]
+    assert float(mean) == pytest.approx(np.mean(singles), rel=1e-12)
+    result = tune_lib.tune(spec, tmp_path, finish=False)
+    assert result.holdout["seeds"] == [2] and np.isfinite(result.holdout["loss_tuned"])
