@@ -93,17 +93,9 @@ def _axis_values(key, spec, mode, rng, samples):
     return np.exp(rng.uniform(np.log(arg[0]), np.log(arg[1]), samples)).tolist()
 
 
-def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None = None) -> SweepSpec:
-    """Validate a sweep dict and expand its members.
-
-    Raises:
-      ValueError: naming the offending key (unknown field, empty axis, bad count, a value
-        that makes the scenario invalid, an axis that changes the static structure).
-    """
-    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ValueError(f"{unknown[0]}: unknown sweep key (known: {sorted(known)})")
+def base_scenario(data: dict, base_dir: pathlib.Path | None = None) -> Scenario:
+    """The ``base`` (a preset name or a scenario file relative to ``base_dir``) of a sweep or
+    tune file, with its ``[overrides]`` applied."""
     base_name = data.get("base", "paper")
     if not isinstance(base_name, str):
         raise ValueError(f"base: expected a preset name or a scenario path, got {base_name!r}")
@@ -117,7 +109,21 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
     overrides = data.get("overrides", {})
     if not isinstance(overrides, dict):
         raise ValueError("overrides: expected a table of dotted scenario keys")
-    base = base.replace(**_flatten(overrides))
+    return base.replace(**_flatten(overrides))
+
+
+def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None = None) -> SweepSpec:
+    """Validate a sweep dict and expand its members.
+
+    Raises:
+      ValueError: naming the offending key (unknown field, empty axis, bad count, a value
+        that makes the scenario invalid, an axis that changes the static structure).
+    """
+    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"{unknown[0]}: unknown sweep key (known: {sorted(known)})")
+    base = base_scenario(data, base_dir)
     mode = data.get("mode", "grid")
     if mode not in MODES:
         raise ValueError(f"mode: {mode!r} is not one of {list(MODES)}")

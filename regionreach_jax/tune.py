@@ -40,8 +40,8 @@ import optax
 from . import collision, regions
 from .controller import Config, Params, closed_loop, initial_state
 from .integrate import rk4
-from .scenario import MODIFICATION_NUMBERS, PRESETS, Scenario, load_scenario, preset
-from .sweep import _flatten, perturbed_initial_conditions
+from .scenario import MODIFICATION_NUMBERS, Scenario
+from .sweep import base_scenario, perturbed_initial_conditions
 
 # Dotted scenario key -> path of the Params leaf it sets.
 TUNABLE = {
@@ -328,17 +328,7 @@ def _positive_number(value, key, integer=False, nonnegative=False):
 def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = None) -> TuneSpec:
     """Validate a tune dict (the TOML of ``regionreach tune``)."""
     _known(data, _SPEC_KEYS, "tune")
-    base_name = data.get("base", "paper")
-    if not isinstance(base_name, str):
-        raise ValueError(f"base: expected a preset name or a scenario path, got {base_name!r}")
-    if base_name in PRESETS:
-        base = preset(base_name)
-    else:
-        path = (base_dir or pathlib.Path.cwd()) / base_name
-        if not path.exists():
-            raise ValueError(f"base: {base_name!r} is neither a preset ({sorted(PRESETS)}) nor a file")
-        base = load_scenario(path)
-    base = base.replace(**_flatten(_require_table(data, "overrides")))
+    base = base_scenario(data, base_dir)
 
     params_table = _require_table(data, "parameters")
     if not params_table:
