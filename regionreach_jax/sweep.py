@@ -207,14 +207,19 @@ def _parse_ic(table) -> dict:
     return {"perturbations": count, **scales}
 
 
-def load_sweep(path) -> SweepSpec:
+def read_toml(path) -> tuple[dict, str, pathlib.Path]:
+    """``(data, text, folder)`` of a sweep or tune file, with a clear error for bad TOML."""
     path = pathlib.Path(path)
     text = path.read_text()
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text), text, path.parent
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"{path}: not a valid TOML file: {err}") from None
-    return parse_sweep(data, source=text, base_dir=path.parent)
+
+
+def load_sweep(path) -> SweepSpec:
+    data, text, folder = read_toml(path)
+    return parse_sweep(data, source=text, base_dir=folder)
 
 
 def perturbed_initial_conditions(base: Scenario, ic: dict, index: int):

@@ -41,7 +41,7 @@ from . import collision, regions
 from .controller import Config, Params, closed_loop, initial_state
 from .integrate import rk4
 from .scenario import MODIFICATION_NUMBERS, Scenario
-from .sweep import base_scenario, perturbed_initial_conditions
+from .sweep import base_scenario, perturbed_initial_conditions, read_toml
 
 # Dotted scenario key -> path of the Params leaf it sets.
 TUNABLE = {
@@ -406,15 +406,8 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
 
 
 def load_tune(path) -> TuneSpec:
-    import tomllib
-
-    path = pathlib.Path(path)
-    text = path.read_text()
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not a valid TOML file: {err}") from None
-    return parse_tune(data, source=text, base_dir=path.parent)
+    data, text, folder = read_toml(path)
+    return parse_tune(data, source=text, base_dir=folder)
 
 
 def _schedule(spec: TuneSpec):
