@@ -349,13 +349,12 @@ def _check_initial_separation(x0: np.ndarray, r: float) -> None:
 
     if len(x0) < 2:
         return
-    d_nn, j_nn = cKDTree(x0).query(x0, k=2)
-    i = int(np.argmin(d_nn[:, 1]))
-    j = int(j_nn[i, 1])
-    d = {(i, j): d_nn[i, 1]}
-    if d[i, j] <= r:
+    distance, index = cKDTree(x0).query(x0, k=2)  # each robot's nearest other robot
+    i = int(np.argmin(distance[:, 1]))
+    j = int(index[i, 1] if index[i, 1] != i else index[i, 0])  # coincident robots: either order
+    if distance[i, 1] <= r:
         raise ValueError(
-            f"robots.x0: robots {min(i, j)} and {max(i, j)} start {d[i, j]:.6g} apart, "
+            f"robots.x0: robots {min(i, j)} and {max(i, j)} start {distance[i, 1]:.6g} apart, "
             f"not farther than the avoidance radius collision.r = {r}"
         )
 
