@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def pair_potential(s, r, R) -> jax.Array:
@@ -35,8 +36,15 @@ def pair_force(diff, r, R) -> jax.Array:
 
 
 def _potential_slope(s, r, R):
-    """``dV/ds`` elementwise (each entry of ``s`` is its own pair)."""
-    return jax.grad(lambda s_: jnp.sum(pair_potential(s_, r, R)))(s)
+    """``dV/ds = 2 (s - R^2)(R^2 - r^2) / (s - r^2)^3`` elementwise on ``r^2 < s < R^2``, else 0.
+
+    Written out rather than ``jax.grad`` of :func:`pair_potential` (the tests check the two
+    agree): it is the innermost all-pairs term, and the closed form needs one division.
+    """
+    inside = (s > r**2) & (s < R**2)
+    gap = jnp.where(inside, s - r**2, 1.0)  # double-where: finite gradients outside
+    inv_gap = 1.0 / gap
+    return jnp.where(inside, 2.0 * (s - R**2) * (R**2 - r**2) * inv_gap * inv_gap * inv_gap, 0.0)
 
 
 def pairwise_differences(x) -> jax.Array:
@@ -44,11 +52,40 @@ def pairwise_differences(x) -> jax.Array:
     return x[:, None] - x[None, :]
 
 
+def _cyclic_pairs(num_robots: int):
+    """Every unordered pair once as ``(i, (i + k) mod N)`` for shifts ``k = 1..N//2``.
+
+    Returns ``(partner, back, once)``: ``[K, N]`` indices ``(i + k) mod N`` and
+    ``(i - k) mod N``, and ``[K]`` whether shift ``k``'s row holds each pair once (for even
+    ``N`` the shift ``N/2`` lists every pair twice, once from each end). Static NumPy arrays.
+    """
+    shifts = np.arange(1, num_robots // 2 + 1)
+    robots = np.arange(num_robots)
+    partner = (robots[None, :] + shifts[:, None]) % num_robots
+    back = (robots[None, :] - shifts[:, None]) % num_robots
+    once = ~((num_robots % 2 == 0) & (shifts == num_robots // 2))
+    return partner, back, once
+
+
+def _from_partners(values, back):
+    """``[K, N, ...]`` per-pair values seen from the other end: row ``k``, robot ``j`` gets
+    the value of the pair ``((j - k) mod N, j)``."""
+    return values[np.arange(values.shape[0])[:, None], back]
+
+
 def all_pairs_forces(x, r, R) -> jax.Array:
-    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2, *B]`` (diagonal terms are 0 by [C8])."""
-    diff = pairwise_differences(x)
+    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2, *B]``.
+
+    Each unordered pair is evaluated once (``N(N-1)/2`` pairs, :func:`_cyclic_pairs`) and
+    gives ``+Δω^ij`` to ``i`` and ``Δω^ji = -Δω^ij`` to ``j`` (exact: ``s`` is the same
+    number from both ends): half the work of the ``N x N`` sum, which the ensembles feel.
+    """
+    partner, back, once = _cyclic_pairs(x.shape[0])
+    diff = x[None] - x[partner]  # [K, N, 2, *B]: x_i - x_{i+k}
     s = jnp.sum(diff**2, axis=2)
-    return jnp.sum(2.0 * _potential_slope(s, r, R)[:, :, None] * diff, axis=1)
+    force = 2.0 * _potential_slope(s, r, R)[:, :, None] * diff
+    mirrored = jnp.where(once.reshape((-1,) + (1,) * (force.ndim - 1)), _from_partners(force, back), 0.0)
+    return jnp.sum(force, axis=0) - jnp.sum(mirrored, axis=0)
 
 
 def squared_distances(x) -> jax.Array:
@@ -62,11 +99,14 @@ def closest_pairs(x, threshold2):
     """Smallest squared pairwise distance and the robots within ``sqrt(threshold2)`` of another.
 
     Returns:
-      ``(min_s, close)``: ``[*B]`` smallest ``d^2`` and ``[N, *B]`` bool mask of robots
-      having a partner at ``d^2 <= threshold2``.
+      ``(min_s, close)``: ``[*B]`` smallest ``d^2`` (``inf`` for one robot) and ``[N, *B]``
+      bool mask of robots having a partner at ``d^2 <= threshold2``.
     """
-    s = squared_distances(x)
-    return jnp.min(s, axis=(0, 1)), jnp.any(s <= threshold2, axis=1)
+    partner, back, _ = _cyclic_pairs(x.shape[0])
+    s = jnp.sum((x[None] - x[partner]) ** 2, axis=2)  # [K, N, *B], each pair once (or twice)
+    near = s <= threshold2
+    close = jnp.any(near, axis=0) | jnp.any(_from_partners(near, back), axis=0)
+    return jnp.min(s, axis=(0, 1), initial=jnp.inf), close
 
 
 # ----------------------------------------------------------------------------- neighbour lists

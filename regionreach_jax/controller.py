@@ -316,12 +316,13 @@ def closed_loop(cfg: Config):
 
         # Eqs. 12, 14, 15; by linearity in θ, Y θ̂ is the left side at θ̂ and Y^T s its vjp.
         s = state.v - v_r
-        y_theta_hat = robots.left_side(model, state.theta_hat, state.x, state.v, a_r, v_r)
+        geo = robots.geometry(model, state.x)  # shared by the three uses below
+        y_theta_hat = robots.left_side(model, state.theta_hat, state.x, state.v, a_r, v_r, geo)
         tau = y_theta_hat - params.K * s - (e + d_xi + d_omega)
         theta_hat_dot = -params.Gamma * robots.regressor_transpose_times(
-            model, state.theta_hat, state.x, state.v, a_r, v_r, s
+            model, state.theta_hat, state.x, state.v, a_r, v_r, s, geo
         )
-        v_dot = robots.acceleration(model, params.theta, state.x, state.v, tau)
+        v_dot = robots.acceleration(model, params.theta, state.x, state.v, tau, geo)
         rate = State(
             x=state.v,
             v=v_dot,

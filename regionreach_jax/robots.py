@@ -34,28 +34,43 @@ import jax.numpy as jnp
 
 class RobotModel(NamedTuple):
     """A Lagrangian model. ``q``, ``dq`` and ``theta`` are lists of component arrays; matrices
-    are nested 2 x 2 lists and vectors lists of two arrays (``0.0`` for a structural zero)."""
+    are nested 2 x 2 lists and vectors lists of two arrays (``0.0`` for a structural zero).
+
+    The matrices see the configuration through ``geometry(q)`` (for the two-link arm
+    ``(cos x_y, sin x_y)``): the controller evaluates the left side, its vjp and the true
+    dynamics at the same ``x``, so the transcendental functions are computed once per
+    evaluation instead of once per use (they dominate the model's cost in float64)."""
 
     name: str
     num_params: int
     default_theta: tuple[float, ...]
-    mass_matrix: Callable  # (q, theta) -> [[m11, m12], [m21, m22]]
-    coriolis: Callable  # (q, dq, theta) -> 2 x 2
-    damping: Callable  # (q, theta) -> 2 x 2
-    gravity: Callable  # (q, theta) -> [g1, g2]
+    geometry: Callable  # q -> features of the configuration, any pytree
+    mass_matrix: Callable  # (geometry, theta) -> [[m11, m12], [m21, m22]]
+    coriolis: Callable  # (geometry, dq, theta) -> 2 x 2
+    damping: Callable  # (geometry, theta) -> 2 x 2
+    gravity: Callable  # (geometry, theta) -> [g1, g2]
 
 
-def _two_link_mass(q, theta):
+def _two_link_geometry(q):
+    return jnp.cos(q[1]), jnp.sin(q[1])
+
+
+def _two_link_mass(geometry, theta):
     a1, a2, a3, a4 = theta
-    c, s = jnp.cos(q[1]), jnp.sin(q[1])
+    c, s = geometry
     m12 = a2 + a3 * c + a4 * s
     return [[a1 + 2 * a3 * c + 2 * a4 * s, m12], [m12, a2]]
 
 
-def _two_link_coriolis(q, dq, theta):
+def _two_link_coriolis(geometry, dq, theta):
     _, _, a3, a4 = theta
-    b = a3 * jnp.sin(q[1]) - a4 * jnp.cos(q[1])
+    c, s = geometry
+    b = a3 * s - a4 * c
     return [[-b * dq[1], -b * (dq[0] + dq[1])], [b * dq[0], 0.0]]
+
+
+def _no_geometry(q):
+    return ()
 
 
 def _zero_matrix(*_):
@@ -66,16 +81,30 @@ def _zero_vector(*_):
     return [0.0, 0.0]
 
 
-def _double_integrator_mass(q, theta):
+def _double_integrator_mass(geometry, theta):
     return [[theta[0], 0.0], [0.0, theta[0]]]
 
 
 MODELS = {
     "two_link": RobotModel(
-        "two_link", 4, (7.0, 2.0, 2.0, 2.0), _two_link_mass, _two_link_coriolis, _zero_matrix, _zero_vector
+        "two_link",
+        4,
+        (7.0, 2.0, 2.0, 2.0),
+        _two_link_geometry,
+        _two_link_mass,
+        _two_link_coriolis,
+        _zero_matrix,
+        _zero_vector,
     ),
     "double_integrator": RobotModel(
-        "double_integrator", 1, (1.0,), _double_integrator_mass, _zero_matrix, _zero_matrix, _zero_vector
+        "double_integrator",
+        1,
+        (1.0,),
+        _no_geometry,
+        _double_integrator_mass,
+        _zero_matrix,
+        _zero_matrix,
+        _zero_vector,
     ),
 }
 
@@ -96,31 +125,49 @@ def _matvec(matrix, vector):
     return [matrix[r][0] * vector[0] + matrix[r][1] * vector[1] for r in range(2)]
 
 
-def _velocity_matrix(model, q, dq, th):
+def geometry(model: RobotModel, x):
+    """The configuration features of every robot at ``x``, computed once (pass them on).
+
+    XLA:CPU fuses elementwise producers into every consumer kernel, so features used by the
+    left side, its vjp and the true dynamics would be recomputed in each (and per output
+    component); in float64, ``cos`` and ``sin`` then dominate a batched step (member-minor
+    ensembles ran 1.3x slower). XLA does not duplicate a division, so dividing by a runtime
+    one gives the features a kernel of their own. Exact: ``f / 1 == f``, and where ``x`` is
+    not finite the features are NaN either way.
+    """
+    q = components(x)
+    one = 1.0 + 0.0 * q[0]  # not a constant, so the division is not folded away
+    return jax.tree.map(lambda feature: feature / one, model.geometry(q))
+
+
+def _velocity_matrix(model, geo, dq, th):
     """``C(q, dq) + D(q)`` as a nested 2 x 2 list."""
-    coriolis, damping = model.coriolis(q, dq, th), model.damping(q, th)
+    coriolis, damping = model.coriolis(geo, dq, th), model.damping(geo, th)
     return [[coriolis[r][c] + damping[r][c] for c in range(2)] for r in range(2)]
 
 
-def _left_side_components(model, theta, x, v, a, y):
-    q, dq = components(x), components(v)
+def _left_side_components(model, theta, geo, v, a, y):
+    dq = components(v)
     th = components(theta, model.num_params)
-    friction = _velocity_matrix(model, q, dq, th)
-    inertia = _matvec(model.mass_matrix(q, th), components(a))
+    friction = _velocity_matrix(model, geo, dq, th)
+    inertia = _matvec(model.mass_matrix(geo, th), components(a))
     drag = _matvec(friction, components(y))
-    gravity = model.gravity(q, th)
+    gravity = model.gravity(geo, th)
     return [inertia[r] + drag[r] + gravity[r] for r in range(2)]
 
 
-def left_side(model: RobotModel, theta, x, v, a, y) -> jax.Array:
-    """``M(x) a + C(x, v) y + D(x) y + g(x)`` for every robot, ``[N, 2, *B]`` (= ``Y θ``)."""
-    out = _left_side_components(model, theta, x, v, a, y)
+def left_side(model: RobotModel, theta, x, v, a, y, geo=None) -> jax.Array:
+    """``M(x) a + C(x, v) y + D(x) y + g(x)`` for every robot, ``[N, 2, *B]`` (= ``Y θ``);
+    ``geo``: :func:`geometry` at ``x`` if already computed."""
+    geo = geometry(model, x) if geo is None else geo
+    out = _left_side_components(model, theta, geo, v, a, y)
     return jnp.stack([jnp.broadcast_to(o, x[:, 0].shape) for o in out], axis=1)
 
 
-def regressor_transpose_times(model: RobotModel, theta, x, v, a, y, s) -> jax.Array:
+def regressor_transpose_times(model: RobotModel, theta, x, v, a, y, s, geo=None) -> jax.Array:
     """``Y(x, v, a, y)^T s`` per robot, ``[N, P, *B]``: the vjp of the left side in ``θ``."""
-    _, pullback = jax.vjp(lambda th: left_side(model, th, x, v, a, y), theta)
+    geo = geometry(model, x) if geo is None else geo
+    _, pullback = jax.vjp(lambda th: left_side(model, th, x, v, a, y, geo), theta)
     return pullback(s)[0]
 
 
@@ -136,15 +183,16 @@ def regressor(model: RobotModel, x, v, a, y) -> jax.Array:
     return jax.vmap(one_robot)(x, v, a, y)
 
 
-def acceleration(model: RobotModel, theta, x, v, tau) -> jax.Array:
+def acceleration(model: RobotModel, theta, x, v, tau, geo=None) -> jax.Array:
     """``ẍ = M^{-1} (τ - C v - D v - g)`` per robot, with the TRUE ``θ``; ``[N, 2, *B]``."""
-    q, dq = components(x), components(v)
+    geo = geometry(model, x) if geo is None else geo
+    dq = components(v)
     th = components(theta, model.num_params)
-    drag = _matvec(_velocity_matrix(model, q, dq, th), dq)
-    gravity = model.gravity(q, th)
+    drag = _matvec(_velocity_matrix(model, geo, dq, th), dq)
+    gravity = model.gravity(geo, th)
     t = components(tau)
     rhs = [t[r] - drag[r] - gravity[r] for r in range(2)]
-    (m11, m12), (m21, m22) = model.mass_matrix(q, th)
+    (m11, m12), (m21, m22) = model.mass_matrix(geo, th)
     det = m11 * m22 - m12 * m21  # closed-form 2 x 2 solve: cheaper than LAPACK per robot
     out = [(m22 * rhs[0] - m12 * rhs[1]) / det, (m11 * rhs[1] - m21 * rhs[0]) / det]
     return jnp.stack([jnp.broadcast_to(o, x[:, 0].shape) for o in out], axis=1)

@@ -49,6 +49,32 @@ def test_pairwise_forces_cancel(points):
     np.testing.assert_allclose(pair, -jnp.swapaxes(pair, 0, 1), atol=1e-12 * scale)
 
 
+@settings(max_examples=100, deadline=None)
+@given(st.floats(0.0, 0.7))
+def test_closed_form_potential_slope_equals_autodiff(d):
+    s = jnp.float64(d) ** 2
+    autodiff = jax.grad(lambda s_: collision.pair_potential(s_, R_AV, R_SENSE))(s)
+    np.testing.assert_allclose(collision._potential_slope(s, R_AV, R_SENSE), autodiff, rtol=1e-12, atol=1e-15)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.tuples(st.floats(-0.6, 0.6), st.floats(-0.6, 0.6)), min_size=1, max_size=9))
+def test_each_pair_once_equals_the_dense_double_sum(points):
+    """Odd and even N (and N = 1): the cyclic half of the pairs gives the N x N sums."""
+    x = jnp.array(points, dtype=jnp.float64)
+    pair = jax.vmap(jax.vmap(collision.pair_force, (0, None, None)), (0, None, None))(
+        collision.pairwise_differences(x), R_AV, R_SENSE
+    )
+    dense = jnp.sum(pair, axis=1)  # diagonal pairs are 0 by [C8]
+    scale = 1.0 + float(jnp.max(jnp.abs(dense)))
+    np.testing.assert_allclose(collision.all_pairs_forces(x, R_AV, R_SENSE), dense, atol=1e-12 * scale)
+    s = collision.squared_distances(x)
+    threshold2 = 0.3**2
+    min_s, close = collision.closest_pairs(x, threshold2)
+    np.testing.assert_array_equal(min_s, jnp.min(s))
+    np.testing.assert_array_equal(close, jnp.any(s <= threshold2, axis=1))
+
+
 def hand_potential_grad_hess(x, z, offsets, sizes, shapes, l):
     grad, hess = np.zeros(2), np.zeros((2, 2))
     for c, size, shape, lk in zip(offsets, sizes, shapes, l):

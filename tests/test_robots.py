@@ -61,7 +61,7 @@ def test_regressor_times_theta_is_left_side(theta, x, v, a, y):
 @settings(max_examples=50, deadline=None)
 @given(vec2)
 def test_mass_matrix_symmetric_positive_definite(x):
-    M = np.array(TWO_LINK.mass_matrix([x[0], x[1]], [7.0, 2.0, 2.0, 2.0]), dtype=float)
+    M = np.array(TWO_LINK.mass_matrix(TWO_LINK.geometry([x[0], x[1]]), [7.0, 2.0, 2.0, 2.0]), dtype=float)
     np.testing.assert_allclose(M, M.T)
     assert np.all(np.linalg.eigvalsh(M) > 0)
     # det M = 6 - 4 sin(2 x_y) >= 2 (MODEL.md)
@@ -81,3 +81,15 @@ def test_double_integrator():
     x, v, a = jnp.array([[1.0, 2.0]]), jnp.array([[0.5, -1.0]]), jnp.array([[3.0, 4.0]])
     np.testing.assert_allclose(robots.regressor(model, x, v, a, v), [[[3.0], [4.0]]])
     np.testing.assert_allclose(robots.acceleration(model, jnp.array([[2.0]]), x, v, a), a / 2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(vec2)
+def test_shared_geometry_is_exactly_the_model_features(x):
+    cos, sin = robots.geometry(TWO_LINK, x[None])
+    assert float(cos[0]) == float(np.cos(x[1])) and float(sin[0]) == float(np.sin(x[1]))
+
+
+def test_geometry_of_a_non_finite_state_is_nan():
+    cos, sin = robots.geometry(TWO_LINK, jnp.array([[np.inf, 1.0], [0.0, np.nan]]))
+    assert np.all(np.isnan(cos)) and np.all(np.isnan(sin))
