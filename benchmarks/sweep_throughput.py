@@ -7,8 +7,11 @@ running: stopped members would make the ensemble look faster than it is).
 
     python benchmarks/sweep_throughput.py [--batches 1 64 1024 4096] [--f32] [--json PATH]
 
-"vmap" in the table is the batched ensemble: members laid out member-minor (the physics is
-written for trailing member axes), sharded over the host devices.
+"vmap" in the table is the batched ensemble (``sweep.run_members``): members laid out
+member-minor (the physics is written for trailing member axes), split over the host devices
+with ``shard_map`` and stepped in cache-sized blocks of ``sweep.MEMBER_BLOCK`` members.
+"loop" calls the jitted single rollout once per member. Each figure is the best of
+``--repeats`` timed runs, the same for both.
 
 Run it as a fresh process: the host-device count (one per core, as the CLI sets it) must
 be fixed before JAX starts.
@@ -39,11 +42,22 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def best_time(run, repeats: int) -> float:
+    """Fastest of ``repeats`` timed calls: this shared machine's timings scatter by 20%."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - t0)
+    return min(times)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024, 4096])
     parser.add_argument("--loop-batches", type=int, nargs="+", default=[64, 1024])
     parser.add_argument("--steps", type=int, default=900)
+    parser.add_argument("--repeats", type=int, default=3, help="timed runs per case; the best counts")
     parser.add_argument("--f32", action="store_true")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args(argv)
@@ -69,11 +83,9 @@ def main(argv=None) -> dict:
         )
         params = sweep.member_params(spec, range(B), dtype)
         t0 = time.perf_counter()
-        jax.block_until_ready(sweep.run_members(cfg, params))  # compiles, then runs
+        batched = sweep.run_members(cfg, params)  # compiles, then runs
         first_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        batched = sweep.run_members(cfg, params)
-        vmap_s = time.perf_counter() - t0
+        vmap_s = best_time(lambda p=params: sweep.run_members(cfg, p), args.repeats)
         compile_s = first_s - vmap_s
         assert bool(batched["completed"].all()), "every benchmark member must run the whole horizon"
         vmap_rate = B * cfg.num_steps / vmap_s
@@ -81,10 +93,10 @@ def main(argv=None) -> dict:
         if B in args.loop_batches:
             singles = [sweep.select_member(params, i) for i in range(B)]
             jax.block_until_ready(single(singles[0]))
-            t0 = time.perf_counter()
-            for p in singles:
-                jax.block_until_ready(single(p))
-            loop_rate = B * cfg.num_steps / (time.perf_counter() - t0)
+            loop_s = best_time(
+                lambda ps=singles: [jax.block_until_ready(single(p)) for p in ps], args.repeats
+            )
+            loop_rate = B * cfg.num_steps / loop_s
         row = {
             "B": B,
             "vmap_member_steps_per_s": vmap_rate,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import hashlib
 import itertools
 import json
@@ -282,43 +283,106 @@ def select_member(params: Params, index: int) -> Params:
     )
 
 
-def _member_sharding(params: Params):
-    """Shard every float leaf along its trailing member axis over the local devices."""
-    devices = jax.local_devices()
-    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
-
-    def place(leaf):
-        if jnp.issubdtype(leaf.dtype, jnp.integer):
-            spec = jax.sharding.PartitionSpec()
-        else:
-            spec = jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
-        return jax.device_put(leaf, jax.sharding.NamedSharding(mesh, spec))
-
-    return jax.tree.map(place, params)
+MEMBER_BLOCK = 32
+"""Members stepped together by one core. The per-member cost of a member-minor step is
+lowest from about 16 to 128 members and rises with more (1.35x at 1024 on this project's
+2-core CI machine): a block's whole working set (``[N, N, 2, 64]`` pair arrays included)
+then stays in the core's caches. Larger device batches run as a loop over blocks."""
 
 
-def run_members(cfg: Config, params: Params, *, segments: int = 10) -> dict:
+def _member_spec(leaf, batched_ints: bool):
+    """Partition spec along the trailing member axis (integer structure leaves replicated)."""
+    if jnp.issubdtype(leaf.dtype, jnp.integer) and not batched_ints:
+        return jax.sharding.PartitionSpec()
+    return jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
+
+
+def _is_member_leaf(leaf) -> bool:
+    return not jnp.issubdtype(leaf.dtype, jnp.integer)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh"))
+def _ensemble_segment(params: Params, carry: integrate.Carry, *, cfg: Config, blocks, block_size, mesh):
+    """``blocks`` saved blocks of a member-minor ensemble: each device steps its own members
+    (``shard_map``: no collective, so a device whose members have all stopped skips ahead on
+    its own), ``block_size`` members at a time (``lax.map`` over member blocks)."""
+    segment = integrate.make_segment(cfg, blocks, save=False)
+
+    def local(params, carry):
+        size = carry.monitors.status.shape[-1]
+        count = size // block_size
+
+        def split(leaf):  # [..., size] -> [count, ..., block_size]
+            return jnp.moveaxis(leaf.reshape(leaf.shape[:-1] + (count, block_size)), -2, 0)
+
+        def merge(leaf):
+            return jnp.moveaxis(leaf, 0, -2).reshape(leaf.shape[1:-1] + (size,))
+
+        shared = jax.tree.map(lambda leaf: None if _is_member_leaf(leaf) else leaf, params)
+        blocked = jax.tree.map(lambda leaf: split(leaf) if _is_member_leaf(leaf) else None, params)
+
+        def run_block(block):
+            block_params, block_carry = block
+            block_params = jax.tree.map(
+                lambda b, s: s if b is None else b, block_params, shared, is_leaf=lambda x: x is None
+            )
+            return segment(block_params, block_carry)[0]
+
+        out = jax.lax.map(run_block, (blocked, jax.tree.map(split, carry)))
+        return jax.tree.map(merge, out)
+
+    specs = (
+        jax.tree.map(lambda leaf: _member_spec(leaf, False), params),
+        jax.tree.map(lambda leaf: _member_spec(leaf, True), carry),
+    )
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=specs[1], check_vma=False)(params, carry)
+
+
+def _pad_members(params: Params, total: int) -> Params:
+    """Repeat the last member up to ``total`` members (padding is sliced off the results)."""
+
+    def pad(leaf):
+        if not _is_member_leaf(leaf) or leaf.shape[-1] == total:
+            return leaf
+        extra = jnp.repeat(leaf[..., -1:], total - leaf.shape[-1], axis=-1)
+        return jnp.concatenate([leaf, extra], axis=-1)
+
+    return jax.tree.map(pad, params)
+
+
+def run_members(cfg: Config, params: Params, *, segments: int = 10, block_size: int = MEMBER_BLOCK) -> dict:
     """Run a member-minor ensemble to the end (or until every member stopped).
 
     The physics is written for trailing ensemble axes, so this is the single-run code with
-    wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Stopped members
-    are frozen; the host stops stepping once all have stopped.
+    wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Members are split
+    evenly over the local devices and stepped ``block_size`` at a time (padded with copies of
+    the last member where the count does not divide). Stopped members are frozen; a block
+    whose members have all stopped skips its remaining steps, and the host stops stepping
+    once every member has stopped.
 
     Returns:
-      metrics with a trailing member axis.
+      metrics with a trailing member axis (one entry per member given).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
-    if len(jax.local_devices()) > 1 and batch % len(jax.local_devices()) == 0:
-        params = _member_sharding(params)
+    devices = jax.local_devices()[: max(1, min(len(jax.local_devices()), batch))]
+    per_device = -(-batch // len(devices))
+    block = min(block_size, per_device)
+    per_device = -(-per_device // block) * block
+    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+    params = _pad_members(params, per_device * len(devices))
+    params = jax.tree.map(
+        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
+    )
     carry = integrate.start(params, cfg=cfg)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
-        carry, _ = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks, save=False)
-        mon = carry.monitors
+        carry = _ensemble_segment(params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
+        mon = carry.monitors  # reading it blocks: no pile-up of dispatched segments
         if bool(jnp.all((mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps))):
             break
-    return jax.tree.map(np.asarray, metrics.summarize_jit(params, carry, cfg=cfg))
+    summary = metrics.summarize_jit(params, carry, cfg=cfg)
+    return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
 
 
 def metric_rows(batched: dict, dt: float) -> list[dict]:

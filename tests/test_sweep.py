@@ -114,6 +114,20 @@ def test_each_member_equals_its_single_run_and_a_bad_member_spoils_nothing(mixed
                 np.testing.assert_allclose(row[key], single[key], rtol=1e-12, err_msg=f"member {i} {key}")
 
 
+def test_member_blocks_and_padding_change_no_result(mixed):
+    """Five members in blocks of two (three blocks, the last padded) equal one block of five."""
+    import jax.numpy as jnp
+
+    cfg = mixed.base.config()
+    params = sw.member_params(mixed, range(5), jnp.float64)
+    whole = sw.run_members(cfg, params, block_size=8)
+    blocked = sw.run_members(cfg, params, block_size=2)
+    assert whole["status"].shape == blocked["status"].shape == (5,)
+    assert whole.keys() == blocked.keys()
+    for key in whole:
+        np.testing.assert_allclose(blocked[key], whole[key], rtol=1e-12, err_msg=key)
+
+
 def test_interrupted_sweep_resumes_to_the_identical_table(mixed, mixed_rows, tmp_path):
     out = tmp_path / "sweep"
     partial = sw.sweep(mixed, out, chunk_size=CHUNK, max_chunks=1)
