@@ -80,9 +80,22 @@ def cmd_sweep(args) -> int:
     from . import sweep as sweep_lib
 
     spec = sweep_lib.load_sweep(args.file)
-    rows = sweep_lib.sweep(spec, args.out, chunk_size=args.chunk_size, dtype=dtype, progress=not args.quiet)
+    rows = sweep_lib.sweep(
+        spec,
+        args.out,
+        chunk_size=args.chunk_size,
+        dtype=dtype,
+        progress=not args.quiet,
+        process=tuple(args.process) if args.process else None,
+    )
     lines = sweep_lib.summary_lines(rows, metric=args.metric)
     print("\n".join(lines))
+    if len(rows) < spec.num_members:
+        print(
+            f"{len(rows)} of {spec.num_members} members done in {args.out}/chunks/; "
+            "the other processes finish the rest"
+        )
+        return 0
     print(f"wrote {args.out}/results.csv ({len(rows)} rows), sweep.toml, base_scenario.toml")
     return 0
 
@@ -175,6 +188,13 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
     sw.add_argument("--chunk-size", type=int, help="members per compiled batch (default: from memory)")
     sw.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
+    sw.add_argument(
+        "--process",
+        type=int,
+        nargs=2,
+        metavar=("INDEX", "COUNT"),
+        help="run chunks INDEX, INDEX+COUNT, ... of a sweep that COUNT processes share through --out",
+    )
     _add_run_options(sw)
     sw.set_defaults(func=cmd_sweep)
     ps = sub.add_parser("plot-sweep", help="heatmap (grid) or scatter (random) of a sweep's results")

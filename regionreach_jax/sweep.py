@@ -420,6 +420,7 @@ def sweep(
     dtype=None,
     progress: bool = False,
     max_chunks: int | None = None,
+    process: tuple[int, int] | None = None,
 ) -> list[dict]:
     """Run every member of a sweep; returns the results table (one dict per member).
 
@@ -428,6 +429,13 @@ def sweep(
     resumes without losing or repeating a member; ``results.csv`` is written at the end with
     the sweep file and the resolved base scenario beside it. ``max_chunks`` stops after that
     many new chunks (for tests of resumption).
+
+    ``process = (index, count)``: this process runs chunks ``index, index + count, ...`` of a
+    sweep that ``count`` processes share through the same ``out_dir`` (a shared filesystem);
+    members are independent, so hosts never communicate. The default with ``out_dir`` is
+    ``(jax.process_index(), jax.process_count())``: after ``jax.distributed.initialize()``
+    every host takes its share. Each process returns the rows whose chunks exist when it
+    ends; whichever sees the last chunk written writes ``results.csv``.
     """
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     cfg = spec.base.config()
@@ -442,6 +450,13 @@ def sweep(
         raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
     starts = list(range(0, spec.num_members, chunk))
     out = pathlib.Path(out_dir) if out_dir is not None else None
+    if process is None:
+        process = (jax.process_index(), jax.process_count()) if out is not None else (0, 1)
+    rank, ranks = process
+    if not 0 <= rank < ranks:
+        raise ValueError(f"process: expected (index, count) with 0 <= index < count, got {process}")
+    if ranks > 1 and out is None:
+        raise ValueError("process: a sweep shared by several processes needs an out_dir to meet in")
     chunk_dir = None
     if out is not None:
         chunk_dir = _prepare_output(spec, out, chunk)
@@ -449,7 +464,12 @@ def sweep(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=spec.num_members, desc="sweep", unit="member")
+        share = [
+            min(chunk, spec.num_members - start)
+            for c, start in enumerate(starts)
+            if c % ranks == rank or (chunk_dir is not None and (chunk_dir / f"chunk_{c:05d}.json").exists())
+        ]
+        bar = tqdm(total=sum(share), desc="sweep", unit="member")
     rows: list[dict] = []
     new_chunks = 0
     for c, start in enumerate(starts):
@@ -457,6 +477,8 @@ def sweep(
         path = chunk_dir / f"chunk_{c:05d}.json" if chunk_dir else None
         if path is not None and path.exists():
             rows.extend(json.loads(path.read_text()))
+        elif c % ranks != rank:
+            continue  # another process's chunk
         else:
             if max_chunks is not None and new_chunks >= max_chunks:
                 break
@@ -481,6 +503,9 @@ def sweep(
             bar.update(len(indices))
     if bar is not None:
         bar.close()
+    if ranks > 1:  # pick up the chunks the other processes finished meanwhile
+        done = [chunk_dir / f"chunk_{c:05d}.json" for c in range(len(starts))]
+        rows = [row for path in done if path.exists() for row in json.loads(path.read_text())]
     if out is not None and len(rows) == spec.num_members:
         write_table(rows, out / "results.csv")
     return rows
@@ -510,11 +535,13 @@ def write_table(rows: list[dict], path) -> None:
     """``results.csv`` (and ``results.parquet`` when pyarrow is installed)."""
     path = pathlib.Path(path)
     columns = list(rows[0])
-    with path.open("w", newline="") as fh:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # processes sharing a sweep may both write
+    with tmp.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
         for row in rows:
             writer.writerow({k: ("" if row[k] is None else row[k]) for k in columns})
+    tmp.replace(path)
     try:
         import pyarrow as pa
         import pyarrow.parquet as pq

@@ -142,6 +142,19 @@ def test_interrupted_sweep_resumes_to_the_identical_table(mixed, mixed_rows, tmp
         sw.sweep(mixed, out, chunk_size=CHUNK + 1)
 
 
+def test_two_processes_share_a_sweep_through_its_folder(mixed, mixed_rows, tmp_path):
+    out = tmp_path / "shared"
+    first = sw.sweep(mixed, out, chunk_size=CHUNK, process=(0, 2))
+    assert first == mixed_rows[:CHUNK] and not (out / "results.csv").exists()
+    second = sw.sweep(mixed, out, chunk_size=CHUNK, process=(1, 2))
+    assert second == mixed_rows
+    assert len((out / "results.csv").read_text().splitlines()) == 1 + mixed.num_members
+    with pytest.raises(ValueError, match="out_dir"):
+        sw.sweep(mixed, chunk_size=CHUNK, process=(0, 2))
+    with pytest.raises(ValueError, match="index < count"):
+        sw.sweep(mixed, out, chunk_size=CHUNK, process=(2, 2))
+
+
 def test_two_host_devices_equal_one(mixed_rows, tmp_path):
     """The same sweep sharded over 2 forced host devices (own process) gives the same table."""
     import json
