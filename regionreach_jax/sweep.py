@@ -1,4 +1,4 @@
-"""Batched gain sweeps: a base scenario plus axes, run as one compiled, vmapped ensemble.
+"""Batched gain sweeps: a base scenario plus axes, run as one compiled, batched ensemble.
 
 A sweep file (TOML) names a base scenario (a preset or a scenario file relative to the
 sweep file), overrides applied to it, and axes of dotted scenario keys. Members are the
@@ -7,9 +7,10 @@ draws (``random``). Initial conditions can be one more axis: seeded perturbation
 v0, each kept more than r apart.
 
 Every member differs from the others only in array values (``Params``), so the whole sweep
-compiles once. Members run in chunks (``vmap`` over the member axis, sharded over the local
-devices); each finished chunk is written to ``chunks/`` at once, so an interrupted sweep
-rerun with the same output folder skips finished chunks and ends with the same table.
+compiles once. Members run in chunks, laid out member-minor, split over the local devices
+with ``shard_map`` and stepped in cache-sized blocks (see :func:`run_members`). Each
+finished chunk is written to ``chunks/`` at once, so an interrupted sweep rerun with the
+same output folder skips finished chunks and ends with the same table.
 A member that diverges or crosses the barrier is frozen and reported; it never spoils the
 other members of its chunk, and a chunk whose members have all stopped stops stepping.
 """
@@ -284,10 +285,10 @@ def select_member(params: Params, index: int) -> Params:
 
 
 MEMBER_BLOCK = 32
-"""Members stepped together by one core. The per-member cost of a member-minor step is
-lowest from about 16 to 128 members and rises with more (1.35x at 1024 on this project's
-2-core CI machine): a block's whole working set (``[N, N, 2, 64]`` pair arrays included)
-then stays in the core's caches. Larger device batches run as a loop over blocks."""
+"""Members one core steps together. Per member, a member-minor step costs least from about
+16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
+block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays in the
+core's caches. Larger device batches run as a loop over blocks."""
 
 
 def _member_spec(leaf, batched_ints: bool):
