@@ -449,6 +449,15 @@ def _tuning_paragraph(lt: dict, t_final: float) -> str:
         f"(the run stops at t = {lt['t_stop_start']:.3g} s) to {lt['loss_final']:.4g} ({ending}); "
         f"tuned gains: {gains}. Over the full {t_final:g} s the tuned literal model {outcome} and "
         f"meets {full['claims_held']}/4 claims."
+        + (
+            ""
+            if lt["completed_final"]
+            else " A run that stops gives the loss no gradient through its stop time, so while every "
+            "run stops the descent wanders (the loss per step is in "
+            "`reproduction_data/literal_tuning/history.csv`), and where it ends is sensitive to "
+            "round-off: a build that differed only in the order of the pair-force sums reached a "
+            "completing 3 s run (loss 4.6) that still stopped at 3.64 s over 30 s."
+        )
     )
 
 
