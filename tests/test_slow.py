@@ -21,13 +21,25 @@ def test_paper_preset_full_run_reports_the_escape(tmp_path):
 
 
 @pytest.mark.slow
-def test_float32_escapes_at_the_same_time_as_float64():
-    # The escape is the model's, not round-off's: both precisions diverge within a few steps
-    # of each other (measured: float32 1.012 s, float64 1.010 s).
-    m32 = rr.simulate(rr.preset("paper"), dtype=jnp.float32).metrics
-    m64 = rr.simulate(rr.preset("paper"), dtype=jnp.float64).metrics
-    assert m32["diverged"] and m64["diverged"]
-    assert abs(m32["event_time"] - m64["event_time"]) <= 0.01
+def test_float32_escapes_within_the_float64_spread_of_round_off_sized_perturbations():
+    """The escape is the model's, and float32 changes it no more than round-off does.
+
+    Near the escape the run is sensitive: of 32 float64 runs started from x0 moved by 1e-7
+    (about float32's round-off), 31 escape in 0.97-1.05 s and one at 1.94 s (measured).
+    Float32's escape time must lie in that spread, and most runs must escape close together.
+    """
+    from regionreach_jax import sweep as sw
+
+    base = {"base": "paper", "overrides": {"t_final": 2.5}}
+    m32 = rr.simulate(rr.preset("paper").replace(t_final=2.5), dtype=jnp.float32).metrics
+    spec = sw.parse_sweep(
+        {**base, "initial_conditions": {"perturbations": 32, "x_scale": 1e-7, "v_scale": 0.0}}
+    )
+    rows = sw.sweep(spec, chunk_size=32, dtype=jnp.float64)
+    assert m32["diverged"] and all(row["status"] == "diverged" for row in rows)
+    times = np.array([row["event_time"] for row in rows])
+    assert times.min() <= m32["event_time"] <= times.max(), (m32["event_time"], times)
+    assert np.mean(np.abs(times - np.median(times)) < 0.05 * np.median(times)) >= 0.9, times
 
 
 @pytest.mark.slow
