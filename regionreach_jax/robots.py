@@ -132,8 +132,9 @@ def geometry(model: RobotModel, x):
     left side, its vjp and the true dynamics would be recomputed in each (and per output
     component); in float64, ``cos`` and ``sin`` then dominate a batched step (member-minor
     ensembles ran 1.3x slower). XLA does not duplicate a division, so dividing by a runtime
-    one gives the features a kernel of their own. Exact: ``f / 1 == f``, and where ``x`` is
-    not finite the features are NaN either way.
+    one gives the features a kernel of their own. Exact: ``f / 1 == f`` (a subnormal ``f``
+    is flushed to 0, as every multiplication that uses it would do on XLA:CPU), and where
+    ``x`` is not finite the features are NaN either way.
     """
     q = components(x)
     one = 1.0 + 0.0 * q[0]  # not a constant, so the division is not folded away

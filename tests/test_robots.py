@@ -23,6 +23,8 @@ y_transpose = jax.jit(
         TWO_LINK, th[None], x[None], v[None], a[None], y[None], s[None]
     )[0]
 )
+shared_geometry = jax.jit(lambda x: robots.geometry(TWO_LINK, x))
+plain_trig = jax.jit(lambda angle: (jnp.cos(angle), jnp.sin(angle)))
 acceleration = jax.jit(
     lambda th, x, v, tau: robots.acceleration(TWO_LINK, th[None], x[None], v[None], tau[None])[0]
 )
@@ -83,11 +85,17 @@ def test_double_integrator():
     np.testing.assert_allclose(robots.acceleration(model, jnp.array([[2.0]]), x, v, a), a / 2)
 
 
+normal = st.floats(-5, 5, allow_nan=False, allow_subnormal=False)
+
+
 @settings(max_examples=30, deadline=None)
-@given(vec2)
+@given(st.tuples(normal, normal).map(lambda t: jnp.array(t, dtype=jnp.float64)))
 def test_shared_geometry_is_exactly_the_model_features(x):
-    cos, sin = robots.geometry(TWO_LINK, x[None])
-    assert float(cos[0]) == float(np.cos(x[1])) and float(sin[0]) == float(np.sin(x[1]))
+    # Against XLA's own cos/sin: the division that keeps the features in a kernel of their own
+    # must not change a bit. (XLA:CPU multiplications and divisions flush subnormals, so a
+    # subnormal sin reads as 0 in every use either way.)
+    cos, sin = shared_geometry(x[None])
+    assert float(cos[0]) == float(plain_trig(x[1])[0]) and float(sin[0]) == float(plain_trig(x[1])[1])
 
 
 def test_geometry_of_a_non_finite_state_is_nan():
