@@ -291,15 +291,17 @@ block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays
 core's caches. Larger device batches run as a loop over blocks."""
 
 
+def _is_member_leaf(leaf) -> bool:
+    """Float leaves of ``Params`` carry the member axis; integer ones (graph edges) are shared."""
+    return not jnp.issubdtype(leaf.dtype, jnp.integer)
+
+
 def _member_spec(leaf, batched_ints: bool):
-    """Partition spec along the trailing member axis (integer structure leaves replicated)."""
-    if jnp.issubdtype(leaf.dtype, jnp.integer) and not batched_ints:
+    """Partition spec along the trailing member axis (shared structure leaves replicated;
+    every carry leaf, integer ones included, is per member: ``batched_ints``)."""
+    if not batched_ints and not _is_member_leaf(leaf):
         return jax.sharding.PartitionSpec()
     return jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
-
-
-def _is_member_leaf(leaf) -> bool:
-    return not jnp.issubdtype(leaf.dtype, jnp.integer)
 
 
 @functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh"))
@@ -365,7 +367,7 @@ def run_members(cfg: Config, params: Params, *, segments: int = 10, block_size: 
       metrics with a trailing member axis (one entry per member given).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
-    devices = jax.local_devices()[: max(1, min(len(jax.local_devices()), batch))]
+    devices = jax.local_devices()[:batch]  # fewer members than devices: one each
     per_device = -(-batch // len(devices))
     block = min(block_size, per_device)
     per_device = -(-per_device // block) * block
