@@ -67,6 +67,12 @@ def _cyclic_pairs(num_robots: int):
     return partner, back, once
 
 
+def _cyclic_differences(x):
+    """``x_i - x_{(i + k) mod N}``, ``[K, N, 2, *B]``, with :func:`_cyclic_pairs`' ``back`` and ``once``."""
+    partner, back, once = _cyclic_pairs(x.shape[0])
+    return x[None] - x[partner], back, once
+
+
 def _from_partners(values, back):
     """``[K, N, ...]`` per-pair values seen from the other end: row ``k``, robot ``j`` gets
     the value of the pair ``((j - k) mod N, j)``."""
@@ -80,8 +86,7 @@ def all_pairs_forces(x, r, R) -> jax.Array:
     gives ``+Δω^ij`` to ``i`` and ``Δω^ji = -Δω^ij`` to ``j`` (exact: ``s`` is the same
     number from both ends): half the work of the ``N x N`` sum, which the ensembles feel.
     """
-    partner, back, once = _cyclic_pairs(x.shape[0])
-    diff = x[None] - x[partner]  # [K, N, 2, *B]: x_i - x_{i+k}
+    diff, back, once = _cyclic_differences(x)
     s = jnp.sum(diff**2, axis=2)
     force = 2.0 * _potential_slope(s, r, R)[:, :, None] * diff
     mirrored = jnp.where(once.reshape((-1,) + (1,) * (force.ndim - 1)), _from_partners(force, back), 0.0)
@@ -102,8 +107,8 @@ def closest_pairs(x, threshold2):
       ``(min_s, close)``: ``[*B]`` smallest ``d^2`` (``inf`` for one robot) and ``[N, *B]``
       bool mask of robots having a partner at ``d^2 <= threshold2``.
     """
-    partner, back, _ = _cyclic_pairs(x.shape[0])
-    s = jnp.sum((x[None] - x[partner]) ** 2, axis=2)  # [K, N, *B], each pair once (or twice)
+    diff, back, _ = _cyclic_differences(x)
+    s = jnp.sum(diff**2, axis=2)  # [K, N, *B], each pair once (twice for k = N/2)
     near = s <= threshold2
     close = jnp.any(near, axis=0) | jnp.any(_from_partners(near, back), axis=0)
     return jnp.min(s, axis=(0, 1), initial=jnp.inf), close

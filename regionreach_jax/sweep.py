@@ -321,18 +321,14 @@ def _ensemble_segment(params: Params, carry: integrate.Carry, *, cfg: Config, bl
         def merge(leaf):
             return jnp.moveaxis(leaf, 0, -2).reshape(leaf.shape[1:-1] + (size,))
 
-        shared = jax.tree.map(lambda leaf: None if _is_member_leaf(leaf) else leaf, params)
-        blocked = jax.tree.map(lambda leaf: split(leaf) if _is_member_leaf(leaf) else None, params)
+        def for_blocks(leaf):  # shared structure (graph edges, a few ints) is repeated per block
+            return split(leaf) if _is_member_leaf(leaf) else jnp.broadcast_to(leaf, (count,) + leaf.shape)
 
         def run_block(block):
-            block_params, block_carry = block
-            block_params = jax.tree.map(
-                lambda b, s: s if b is None else b, block_params, shared, is_leaf=lambda x: x is None
-            )
-            return segment(block_params, block_carry)[0]
+            return segment(*block)[0]
 
-        out = jax.lax.map(run_block, (blocked, jax.tree.map(split, carry)))
-        return jax.tree.map(merge, out)
+        blocks_in = (jax.tree.map(for_blocks, params), jax.tree.map(split, carry))
+        return jax.tree.map(merge, jax.lax.map(run_block, blocks_in))
 
     specs = (
         jax.tree.map(lambda leaf: _member_spec(leaf, False), params),
