@@ -454,9 +454,7 @@ def _tuning_paragraph(lt: dict, t_final: float) -> str:
             if lt["completed_final"]
             else " A run that stops gives the loss no gradient through its stop time, so while every "
             "run stops the descent wanders (the loss per step is in "
-            "`reproduction_data/literal_tuning/history.csv`), and where it ends is sensitive to "
-            "round-off: a build that differed only in the order of the pair-force sums reached a "
-            "completing 3 s run (loss 4.6) that still stopped at 3.64 s over 30 s."
+            "`reproduction_data/literal_tuning/history.csv`) and where it ends is not robust."
         )
     )
 
