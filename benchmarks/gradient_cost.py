@@ -21,6 +21,9 @@ import subprocess
 import sys
 import time
 
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from timing import best_time  # noqa: E402
+
 KEYS = [
     "gains.K",
     "gains.Gamma",
@@ -61,11 +64,7 @@ def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
         t0 = time.perf_counter()
         jax.block_until_ready(f(u0))
         first = time.perf_counter() - t0
-        best = float("inf")
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f(u0))
-            best = min(best, time.perf_counter() - t0)
+        best = best_time(lambda: jax.block_until_ready(f(u0)), repeats)
         return first - best, best
 
     fwd_compile, fwd = timed(forward)

@@ -26,6 +26,7 @@ from regionreach_jax import integrate  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from numpy_reference import NumpyClosedLoop  # noqa: E402
+from timing import best_time  # noqa: E402
 
 
 def main(argv=None) -> dict:
@@ -45,12 +46,7 @@ def main(argv=None) -> dict:
     compiled = run.lower(params).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(params))
-    jax_times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(compiled(params))
-        jax_times.append(time.perf_counter() - t0)
-    jax_s = min(jax_times)
+    jax_s = best_time(lambda: jax.block_until_ready(compiled(params)), args.repeats)
 
     reference = NumpyClosedLoop(scenario.data)
     numpy_steps = args.numpy_steps or steps

@@ -36,20 +36,11 @@ from regionreach_jax import integrate, sweep  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from numpy_reference import NumpyClosedLoop  # noqa: E402
+from timing import best_time  # noqa: E402
 
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-
-
-def best_time(run, repeats: int) -> float:
-    """Fastest of ``repeats`` timed calls: this shared machine's timings scatter by 20%."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main(argv=None) -> dict:
