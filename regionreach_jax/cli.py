@@ -41,6 +41,9 @@ def _load(args):
         overrides["t_final"] = args.t_final
     if args.dt is not None:
         overrides["dt"] = args.dt
+    for name in ("integrator", "rtol"):
+        if getattr(args, name, None) is not None:
+            overrides[f"options.{name}"] = getattr(args, name)
     return scenario.replace(**overrides) if overrides else scenario
 
 
@@ -80,6 +83,8 @@ def cmd_sweep(args) -> int:
     from . import sweep as sweep_lib
 
     spec = sweep_lib.load_sweep(args.file)
+    if args.recheck and spec.recheck is None:
+        spec = sweep_lib.with_recheck(spec)
     rows = sweep_lib.sweep(
         spec,
         args.out,
@@ -171,7 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--preset", help="built-in scenario, e.g. 'paper'")
     sim.add_argument("--out", required=True, help="output folder")
     sim.add_argument("--t-final", type=float, help="override t_final [s]")
-    sim.add_argument("--dt", type=float, help="override the RK4 step")
+    sim.add_argument("--dt", type=float, help="override the RK4 step (adaptive: the save grid's unit)")
+    sim.add_argument(
+        "--integrator", choices=["rk4", "tsit5", "dopri5"], help="override options.integrator (default rk4)"
+    )
+    sim.add_argument("--rtol", type=float, help="override options.rtol (adaptive integrators)")
     sim.add_argument("--num-robots", type=int, help="--preset swarm: number of robots")
     sim.add_argument(
         "--seed", type=int, help="--preset swarm: seed of the lattice jitter and the pinned robots"
@@ -194,6 +203,12 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("INDEX", "COUNT"),
         help="run chunks INDEX, INDEX+COUNT, ... of a sweep that COUNT processes share through --out",
+    )
+    sw.add_argument(
+        "--recheck",
+        action="store_true",
+        help="rerun every member that stops under RK4 with the adaptive integrator (tsit5, rtol 1e-8); "
+        "its verdict becomes `status`, RK4's is kept as `rk4_status`",
     )
     _add_run_options(sw)
     sw.set_defaults(func=cmd_sweep)

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from . import collision, regions, robots
 from .graph import Graph, neighbor_sum
 from .neighbors import Capacity, NeighborList
+from .solvers import SOLVERS, StepControl
 
 RHO_MODES = ("neighbors", "with_region")
 COUPLINGS = ("paper", "floored", "none")
@@ -164,6 +165,10 @@ class Config:
       interactions: ``"all-pairs"`` (``O(N^2)``, any ensemble) or ``"neighbor-list"`` (``O(N)``,
         single runs; see ``neighbors.py``).
       capacity: the neighbour list's static sizes (``interactions = "neighbor-list"`` only).
+      integrator: ``"rk4"`` (fixed ``dt``) or an adaptive pair of ``solvers.SOLVERS``
+        (``"tsit5"``, ``"dopri5"``); adaptive runs save every ``save_every * dt`` and start
+        with the step ``dt``.
+      control: the adaptive step-size controller's settings (unused by RK4).
     """
 
     num_robots: int
@@ -178,6 +183,16 @@ class Config:
     save_every: int = 10
     interactions: str = "all-pairs"
     capacity: Capacity | None = None
+    integrator: str = "rk4"
+    control: StepControl = StepControl()
+
+    def __post_init__(self):
+        if self.integrator not in SOLVERS:
+            raise ValueError(f"options.integrator: {self.integrator!r} is not one of {list(SOLVERS)}")
+
+    @property
+    def adaptive(self) -> bool:
+        return SOLVERS[self.integrator] is not None
 
     @property
     def uses_neighbor_list(self) -> bool:

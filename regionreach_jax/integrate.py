@@ -1,77 +1,88 @@
-"""Classic RK4 over pytrees and the ``lax.scan`` rollout with monitors carried in the scan.
+"""Time stepping: the one guarded *attempt* that every rollout is built from.
 
-The rollout advances ``save_every`` RK4 steps per *block* and records one trajectory row per
-block. Everything a user needs to judge a run is carried, not recomputed from saved rows:
+Solvers (``options.integrator``; the registry :data:`~regionreach_jax.solvers.SOLVERS`):
 
-* the running minimum pairwise distance (checked after every RK4 step);
-* extremes of ``ρ``, ``α``, ``β`` and ``|τ|``;
-* an event status: a crossed collision barrier (``d <= r``) or divergence (a non-finite
-  state entry or one above ``divergence_threshold``), with the step and robots involved.
+* ``rk4``: classic fourth-order Runge-Kutta with the fixed step ``dt`` (the default, and the
+  reference for the paper comparison).
+* ``tsit5``: Tsitouras' 5(4) pair (2011), FSAL, with an embedded error estimate.
+* ``dopri5``: Dormand-Prince 5(4) (1980), FSAL, with an embedded error estimate.
+
+The embedded pairs run under a PI step-size controller (Hairer, Nørsett & Wanner II, IV.2)
+with ``rtol``, ``atol``, ``dt_min``, ``dt_max`` and ``max_steps``. Time and step size live
+in the carry (:class:`Clock`), per run and per ensemble member, so fixed and adaptive steps
+share the monitors, events and saves:
+
+* saves land on the scenario's save times ``j * save_every * dt`` exactly (an adaptive step
+  that would pass one is clamped to it);
+* after every accepted step: the running minimum pairwise distance, extremes of ``ρ``, ``α``,
+  ``β``, ``|τ|``, and the events: a crossed collision barrier (``d <= r``; its time located
+  inside the step on the cubic Hermite interpolant of the positions) or divergence (a state
+  entry non-finite or above ``divergence_threshold``), with the robots involved;
+* adaptive only: ``stalled`` when the controller's step falls below ``dt_min`` (how a
+  finite-time escape shows), ``max_steps`` when the attempt budget runs out first.
 
 After an event the state is frozen at the last good step (a ``where``, so it works under
-``jit`` and ``vmap``): one member's failure never turns into NaN elsewhere. Steps past
-``num_steps`` are no-ops too, so a run can be cut into equal segments for progress bars.
+``jit`` and ``vmap``): one member's failure never turns into NaN elsewhere.
+
+:func:`make_attempt` is the core. Three loops drive it, and they differ only in how they
+repeat it: :func:`make_block` (to the next save time; single runs with a trajectory, and
+sweep chunks), and :func:`solve` (a bounded ``lax.scan`` of attempts with ``jax.checkpoint``
+and a loss accumulator: the tuner's reverse-mode rollout). A member-minor ensemble is the
+same code with trailing member axes on every array.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 
 from . import collision, regions
 from . import neighbors as nbr
-from .controller import STATE_FIELDS, Config, Params, State, closed_loop, initial_state
+from .controller import STATE_FIELDS, Aux, Config, Params, State, closed_loop, initial_state
+from .solvers import SOLVERS, StepControl, embedded_step, error_ratio, next_step_size, rk4
 
-RUNNING, BARRIER_CROSSED, DIVERGED = 0, 1, 2
-STATUS_NAMES = {RUNNING: "completed", BARRIER_CROSSED: "barrier_crossed", DIVERGED: "diverged"}
+RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS = 0, 1, 2, 3, 4
+STATUS_NAMES = {
+    RUNNING: "completed",
+    BARRIER_CROSSED: "barrier_crossed",
+    DIVERGED: "diverged",
+    STALLED: "stalled",
+    MAX_STEPS: "max_steps",
+}
+"""Status codes of the carried monitors and their names (``metrics.json``, ``results.csv``)."""
+
+_LOCATE_ITERATIONS = 30  # bisection halvings of the barrier's step: 1e-9 of the step
 
 
-def rk4(vector_field, dt):
-    """Classic fourth-order Runge-Kutta step over pytrees.
-
-    Args:
-      vector_field: ``f(t, y, args) -> (dy/dt, aux)`` with ``dy/dt`` shaped like ``y``.
-      dt: step size.
-
-    Returns:
-      ``step(t, y, args) -> (y_next, aux)``, ``aux`` from the first stage (at ``(t, y)``).
-    """
-
-    def axpy(a, x, y):
-        return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
-
-    def step(t, y, args):
-        k1, aux = vector_field(t, y, args)
-        k2, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k1, y), args)
-        k3, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k2, y), args)
-        k4, _ = vector_field(t + dt, axpy(dt, k3, y), args)
-        y_next = jax.tree.map(
-            lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
-        )
-        return y_next, aux
-
-    return step
+# ----------------------------------------------------------------------------- the carry
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Monitors:
-    """Quantities carried through the scan.
+    """Quantities carried through the rollout.
 
     Attributes:
-      min_dist2: ``[]`` smallest squared pairwise distance so far (every RK4 step).
+      min_dist2: ``[]`` smallest squared pairwise distance so far (every accepted step).
       min_rho, max_alpha, max_beta, max_abs_tau: ``[]`` extremes over the run.
-      status: ``[]`` int32, ``RUNNING`` / ``BARRIER_CROSSED`` / ``DIVERGED``.
-      event_step: ``[]`` int32, the step whose result triggered the event (-1: none).
-      event_robots: ``[N]`` bool, robots involved in the event.
+      status: ``[]`` int32, a code of :data:`STATUS_NAMES`.
+      event_step: ``[]`` int32, the accepted-step count at the event plus one (-1: none).
+      event_time: ``[]`` time of the event (NaN: none): a barrier crossing located inside
+        its step; the end of the failed step for a divergence; the time reached when the run
+        stalled or ran out of steps.
+      event_step_size: ``[]`` the step size at the event (NaN: none; for ``stalled`` the
+        controller's step that fell below ``dt_min``).
+      event_robots: ``[N]`` bool, robots involved in the event (for ``stalled``: those whose
+        local error was largest).
       event_fields: ``[len(STATE_FIELDS)]`` bool, state fields that diverged.
       event_values: ``[len(STATE_FIELDS)]`` largest ``|entry|`` of each field in the rejected
         state of the event step (what ran away, and how far; may be inf or NaN).
-      inside_since: ``[]`` first saved time from which every robot stayed inside (NaN: none).
-      steps_done: ``[]`` int32, steps accepted so far; the state is at ``steps_done * dt``.
+      inside_since: ``[]`` first save time from which every robot stayed inside (NaN: none).
+      steps_done: ``[]`` int32, accepted steps.
     """
 
     min_dist2: jax.Array
@@ -81,6 +92,8 @@ class Monitors:
     max_abs_tau: jax.Array
     status: jax.Array
     event_step: jax.Array
+    event_time: jax.Array
+    event_step_size: jax.Array
     event_robots: jax.Array
     event_fields: jax.Array
     event_values: jax.Array
@@ -90,10 +103,44 @@ class Monitors:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class Clock:
+    """Time and step size, per run (``[*B]`` per member).
+
+    Attributes:
+      t: time of the state.   h: the next step size to try (``dt`` for RK4).
+      prev_ratio: the last accepted error ratio (the PI controller's memory).
+      next_save: index ``j`` of the next save time ``min(j save_every, num_steps) dt``;
+        past :func:`num_blocks`: the run reached ``t_final``.
+      attempts, rejected: step attempts so far, and how many the error test rejected.
+    """
+
+    t: jax.Array
+    h: jax.Array
+    prev_ratio: jax.Array
+    next_save: jax.Array
+    attempts: jax.Array
+    rejected: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Carry:
+    """Everything a rollout carries.
+
+    Attributes:
+      state: the closed loop's state.   monitors: :class:`Monitors`.   clock: :class:`Clock`.
+      first_stage: ``(rate, aux)`` of the vector field at ``(t, state)`` for the FSAL pairs
+        (``None`` for RK4).
+      loss: a pytree of running integrals (``None`` unless the rollout accumulates a loss).
+      neighbors: the neighbour list (``interactions = "neighbor-list"`` only).
+    """
+
     state: State
     monitors: Monitors
-    neighbors: nbr.NeighborList | None = None  # interactions = "neighbor-list" only
+    clock: Clock
+    first_stage: tuple[State, Aux] | None = None
+    loss: dict | None = None
+    neighbors: nbr.NeighborList | None = None
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -133,8 +180,18 @@ def _per_robot_axes(leaf, num_batch: int) -> tuple:
     return tuple(range(1, leaf.ndim - num_batch))
 
 
-def init_carry(cfg: Config, params: Params) -> Carry:
-    """The carry at ``t = 0``."""
+def num_blocks(cfg: Config) -> int:
+    """Save times after ``t = 0``: ``ceil(num_steps / save_every)``."""
+    return -(-cfg.num_steps // cfg.save_every)
+
+
+def _vector_field(cfg: Config):
+    field = closed_loop(cfg)
+    return lambda t, y, args: field(t, y, *args)
+
+
+def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
+    """The carry at ``t = 0`` (``loss``: the accumulator's zero pytree, if any)."""
     state = initial_state(params)
     dtype = state.x.dtype
     batch = batch_shape(params)
@@ -144,23 +201,43 @@ def init_carry(cfg: Config, params: Params) -> Carry:
             raise ValueError("interactions = 'neighbor-list' runs one scenario at a time (no ensemble axes)")
         neighbors = nbr.build(state.x, interaction_cutoff(params), cfg.capacity)
     min_dist2, _ = closest(cfg, params, state.x, neighbors)
-    inside = all_inside(cfg, params, state.x, jnp.zeros(batch, dtype))
+    zero = jnp.zeros(batch, dtype)
+    inside = all_inside(cfg, params, state.x, zero)
     fields = len(STATE_FIELDS)
+    nan = jnp.full(batch, jnp.nan, dtype)
     monitors = Monitors(
         min_dist2=min_dist2,
         min_rho=jnp.ones(batch, dtype),
         max_alpha=jnp.max(state.alpha, axis=0),
         max_beta=jnp.max(state.beta, axis=0),
-        max_abs_tau=jnp.zeros(batch, dtype),
+        max_abs_tau=zero,
         status=jnp.full(batch, RUNNING, jnp.int32),
         event_step=jnp.full(batch, -1, jnp.int32),
+        event_time=nan,
+        event_step_size=nan,
         event_robots=jnp.zeros((cfg.num_robots,) + batch, bool),
         event_fields=jnp.zeros((fields,) + batch, bool),
         event_values=jnp.zeros((fields,) + batch, dtype),
         inside_since=jnp.where(inside, 0.0, jnp.nan).astype(dtype),
         steps_done=jnp.zeros(batch, jnp.int32),
     )
-    return Carry(state, monitors, neighbors)
+    control = cfg.control
+    first_h = cfg.dt if not cfg.adaptive else min(max(cfg.dt, control.dt_min), control.dt_max)
+    clock = Clock(
+        t=zero,
+        h=jnp.full(batch, first_h, dtype),
+        prev_ratio=jnp.full(batch, 1e-4, dtype),
+        next_save=jnp.ones(batch, jnp.int32),
+        attempts=jnp.zeros(batch, jnp.int32),
+        rejected=jnp.zeros(batch, jnp.int32),
+    )
+    first_stage = _vector_field(cfg)(zero, state, (params, neighbors)) if cfg.adaptive else None
+    return Carry(state, monitors, clock, first_stage, loss, neighbors)
+
+
+def finished(cfg: Config, carry: Carry) -> jax.Array:
+    """``[*B]``: the run has stopped (an event, a stall, the step budget) or reached ``t_final``."""
+    return (carry.monitors.status != RUNNING) | (carry.clock.next_save > num_blocks(cfg))
 
 
 def _bad_entries(state: State, threshold, num_batch: int):
@@ -186,34 +263,161 @@ def _field_magnitudes(state: State, num_batch: int) -> jax.Array:
     )
 
 
-def make_step(cfg: Config):
-    """One guarded RK4 step: ``step(params, carry) -> carry``."""
-    field = closed_loop(cfg)
-    rk4_step = rk4(lambda t, y, args: field(t, y, *args), cfg.dt)
+def _robot_errors(error: State, y: State, control: StepControl, num_batch: int):
+    """Largest scaled local error of each robot ``[N, *B]`` (who stalled the controller)."""
+    worst = []
+    for e, a in zip(jax.tree.leaves(error), jax.tree.leaves(y)):
+        scaled = jnp.abs(e) / (control.atol + control.rtol * jnp.abs(a))
+        worst.append(jnp.max(scaled, axis=_per_robot_axes(e, num_batch), initial=0.0))
+    worst = jnp.max(jnp.stack(worst), axis=0)
+    return worst >= jnp.max(worst, axis=0) * 0.5
 
-    def step(params: Params, carry: Carry) -> Carry:
-        state, mon, neighbors = carry.state, carry.monitors, carry.neighbors
-        k = mon.steps_done
+
+def _hermite(x0, v0, x1, v1, h, s):
+    """Cubic Hermite interpolant of the positions at fraction ``s`` of a step (``ẋ = v``)."""
+    s2, s3 = s * s, s * s * s
+    return (
+        (2 * s3 - 3 * s2 + 1) * x0 + (s3 - 2 * s2 + s) * h * v0 + (-2 * s3 + 3 * s2) * x1 + (s3 - s2) * h * v1
+    )
+
+
+def _locate_crossing(cfg, params, neighbors, old: State, new: State, h, crossed):
+    """Fraction ``s`` in ``(0, 1]`` of the step at which the closest pair first reaches ``r``
+    (bisection on the Hermite interpolant; 1 where the run did not cross)."""
+    r2 = params.r**2
+
+    def below(s):
+        x = _hermite(old.x, old.v, new.x, new.v, h, s)
+        return closest(cfg, params, x, neighbors)[0] <= r2
+
+    def halve(_, bounds):
+        lo, hi = bounds
+        mid = 0.5 * (lo + hi)
+        hit = below(mid)
+        return jnp.where(hit, lo, mid), jnp.where(hit, mid, hi)
+
+    zero = jnp.zeros_like(h)
+    _, hi = jax.lax.fori_loop(0, _LOCATE_ITERATIONS, halve, (zero, jnp.ones_like(h)))
+    return jnp.where(crossed, hi, 1.0)
+
+
+def make_attempt(
+    cfg: Config,
+    *,
+    accumulate: Callable | None = None,
+    locate_events: bool = True,
+    step_wrapper: Callable | None = None,
+):
+    """The core: one guarded step attempt for a run or every member of an ensemble.
+
+    Args:
+      cfg: static configuration (``cfg.integrator`` picks the solver).
+      accumulate: ``rates(t, state, aux, params) -> pytree`` integrated with the left-point
+        rule over accepted steps into ``carry.loss`` (the tuner's loss).
+      locate_events: locate a barrier crossing inside its step (a few extra pair scans on
+        the rare step that crosses; the tuner, which only needs the stop, turns it off).
+      step_wrapper: wraps the solver's step function (the tuner's non-finite-safe backward).
+
+    Returns:
+      ``attempt(params, carry) -> carry``. A finished run's attempt is a no-op.
+    """
+    vector_field = _vector_field(cfg)
+    tableau = SOLVERS[cfg.integrator]
+    control = cfg.control
+    last_save = num_blocks(cfg)
+    if tableau is None:
+        solver = rk4(vector_field, cfg.dt)
+
+        def raw_step(t, y, h, args, first_stage):
+            y_new, aux = solver(t, y, args)
+            return y_new, None, None, aux
+
+    else:
+        solver = embedded_step(tableau, vector_field)
+
+        def raw_step(t, y, h, args, first_stage):
+            k1, aux = first_stage
+            y_new, error, k_last, aux_last = solver(t, y, h, args, k1)
+            return y_new, error, (k_last, aux_last), aux
+
+    step = step_wrapper(raw_step) if step_wrapper is not None else raw_step
+
+    def attempt(params: Params, carry: Carry) -> Carry:
+        state, mon, clock, neighbors = carry.state, carry.monitors, carry.clock, carry.neighbors
         num_batch = len(batch_shape(params))
         dtype = state.x.dtype
-        t = k.astype(dtype) * cfg.dt
-        active = (mon.status == RUNNING) & (k < cfg.num_steps)
+        active = ~finished(cfg, carry)
+        save_step = jnp.minimum(clock.next_save * cfg.save_every, cfg.num_steps)
+        k = mon.steps_done
+        if tableau is None:  # fixed steps: times from the step count (no drift)
+            t = k.astype(dtype) * cfg.dt
+            h = jnp.full_like(t, cfg.dt)
+            t_new = (k + 1).astype(dtype) * cfg.dt
+            lands = (k + 1) == save_step
+        else:
+            t = clock.t
+            t_save = save_step.astype(dtype) * cfg.dt
+            lands = t + clock.h >= t_save
+            h = jnp.where(lands, t_save - t, clock.h)
+            t_new = jnp.where(lands, t_save, t + h)
         if neighbors is not None:
             neighbors = nbr.update(
                 neighbors, state.x, state.v, cfg.dt, interaction_cutoff(params), cfg.capacity
             )
 
-        new, aux = rk4_step(t, state, (params, neighbors))
+        new, error, next_stage, aux = step(t, state, h, (params, neighbors), carry.first_stage)
+        if tableau is None:
+            passed = jnp.ones_like(active)
+        else:
+            ratio = error_ratio(error, state, new, control, num_batch)
+            passed = ratio <= 1.0
+
         d2, close = closest(cfg, params, new.x, neighbors)
         field_bad, robot_bad = _bad_entries(new, params.divergence_threshold, num_batch)
-        diverged = jnp.any(field_bad, axis=0)
-        barrier = ~diverged & (d2 <= params.r**2)
+        diverged = passed & jnp.any(field_bad, axis=0)
+        barrier = passed & ~diverged & (d2 <= params.r**2)
         event = active & (diverged | barrier)
-        accept = active & ~event
+        accept = active & passed & ~event
+
+        event_time = t_new
+        if locate_events:
+            crossing = active & barrier
+            fraction = jax.lax.cond(
+                jnp.any(crossing),
+                lambda: _locate_crossing(cfg, params, neighbors, state, new, h, crossing),
+                lambda: jnp.ones_like(h),
+            )
+            event_time = jnp.where(barrier, t + fraction * h, t_new)
+
+        # Step-size control and the adaptive stops.
+        attempts = clock.attempts + active.astype(jnp.int32)
+        if tableau is None:
+            h_next, prev_ratio = clock.h, clock.prev_ratio
+            stall = jnp.zeros_like(active)
+            out_of_steps = jnp.zeros_like(active)
+        else:
+            h_ctrl, prev_ratio = next_step_size(control, tableau.order, h, ratio, clock.prev_ratio, accept)
+            # A step clamped to land on a save time says nothing about the step after it.
+            h_next = jnp.where(accept & lands, jnp.maximum(h_ctrl, clock.h), h_ctrl)
+            h_next = jnp.where(active, h_next, clock.h)
+            prev_ratio = jnp.where(active, prev_ratio, clock.prev_ratio)
+            reached_end = accept & lands & (clock.next_save == last_save)
+            stall = active & ~event & ~reached_end & (h_next < control.dt_min)
+            out_of_steps = active & ~event & ~reached_end & ~stall & (attempts >= control.max_steps)
 
         keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        state = jax.tree.map(keep, new, state)
-        mon = Monitors(
+        new_state = jax.tree.map(keep, new, state)
+        t_now = jnp.where(accept, t_new, t)
+        saved = accept & lands
+        inside = all_inside(cfg, params, new.x, t_new)
+        since = jnp.where(inside, jnp.where(jnp.isnan(mon.inside_since), t_new, mon.inside_since), jnp.nan)
+        stopped = stall | out_of_steps
+        status = jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status)
+        status = jnp.where(stall, STALLED, jnp.where(out_of_steps, MAX_STEPS, status)).astype(jnp.int32)
+        event_robots = jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots)
+        if tableau is not None:
+            event_robots = jnp.where(stall, _robot_errors(error, state, control, num_batch), event_robots)
+        monitors = Monitors(
             min_dist2=jnp.where(accept | (event & barrier), jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
             min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho, axis=0)), mon.min_rho),
             max_alpha=keep(jnp.maximum(mon.max_alpha, jnp.max(new.alpha, axis=0)), mon.max_alpha),
@@ -221,70 +425,131 @@ def make_step(cfg: Config):
             max_abs_tau=jnp.where(
                 active, jnp.maximum(mon.max_abs_tau, jnp.max(jnp.abs(aux.tau), axis=(0, 1))), mon.max_abs_tau
             ),
-            status=jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status).astype(
-                jnp.int32
-            ),
-            event_step=jnp.where(event, k + 1, mon.event_step),
-            event_robots=jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots),
+            status=status,
+            event_step=jnp.where(event | stopped, k + 1, mon.event_step),
+            event_time=jnp.where(event, event_time, jnp.where(stopped, t_now, mon.event_time)),
+            event_step_size=jnp.where(event, h, jnp.where(stopped, h_next, mon.event_step_size)),
+            event_robots=event_robots,
             event_fields=jnp.where(event & diverged, field_bad, mon.event_fields),
             event_values=jnp.where(event, _field_magnitudes(new, num_batch), mon.event_values),
-            inside_since=mon.inside_since,
+            inside_since=jnp.where(saved, since, mon.inside_since),
             steps_done=jnp.where(accept, k + 1, k),
         )
-        return Carry(state, mon, neighbors)
+        clock = Clock(
+            t=jnp.where(active, t_now, clock.t),
+            h=h_next,
+            prev_ratio=prev_ratio,
+            next_save=clock.next_save + saved.astype(jnp.int32),
+            attempts=attempts,
+            rejected=clock.rejected + (active & ~passed).astype(jnp.int32),
+        )
+        first_stage = carry.first_stage
+        if tableau is not None:
+            first_stage = jax.tree.map(keep, next_stage, first_stage)
+        loss = carry.loss
+        if accumulate is not None:
+            rates = accumulate(t, state, aux, params)
+            loss = jax.tree.map(lambda acc, rate: acc + jnp.where(accept, h * rate, 0.0), loss, rates)
+        return Carry(new_state, monitors, clock, first_stage, loss, neighbors)
 
-    return step
+    return attempt
 
 
-def make_block(cfg: Config):
-    """``save_every`` guarded steps, then the saved-time bookkeeping of ``inside_since``."""
-    step = make_step(cfg)
+# ----------------------------------------------------------------------------- loops over attempts
+
+
+def make_block(cfg: Config, **core_options):
+    """``block(params, carry) -> carry``: attempts until every run (member) has passed its
+    next save time or stopped. RK4: ``save_every`` steps; adaptive: a ``while_loop``."""
+    attempt = make_attempt(cfg, **core_options)
+    if not cfg.adaptive:
+        return lambda params, carry: jax.lax.fori_loop(
+            0, cfg.save_every, lambda _, c: attempt(params, c), carry
+        )
 
     def block(params: Params, carry: Carry) -> Carry:
-        start = carry.monitors.steps_done
-        carry = jax.lax.fori_loop(0, cfg.save_every, lambda _, c: step(params, c), carry)
-        mon = carry.monitors
-        advanced = mon.steps_done == jnp.minimum(start + cfg.save_every, cfg.num_steps)
-        advanced &= (mon.status == RUNNING) & (mon.steps_done > start)
-        dtype = carry.state.x.dtype
-        t = mon.steps_done.astype(dtype) * cfg.dt
-        inside = all_inside(cfg, params, carry.state.x, t)
-        since = jnp.where(inside, jnp.where(jnp.isnan(mon.inside_since), t, mon.inside_since), jnp.nan)
-        mon = dataclasses.replace(mon, inside_since=jnp.where(advanced, since, mon.inside_since))
-        return Carry(carry.state, mon, carry.neighbors)
+        target = _earliest_save(cfg, carry)
+
+        def pending(c):
+            return jnp.any(~finished(cfg, c) & (c.clock.next_save <= target))
+
+        return jax.lax.while_loop(pending, lambda c: attempt(params, c), carry)
 
     return block
 
 
-def num_blocks(cfg: Config) -> int:
-    """Saved rows after ``t = 0``: ``ceil(num_steps / save_every)``."""
-    return -(-cfg.num_steps // cfg.save_every)
+def _earliest_save(cfg: Config, carry: Carry):
+    """The next save time index of the run (member) furthest behind, among those still running."""
+    return jnp.min(jnp.where(finished(cfg, carry), num_blocks(cfg) + 1, carry.clock.next_save))
 
 
-def saved_row(carry: Carry, dt) -> dict:
+def saved_row(carry: Carry) -> dict:
     """One trajectory row: time and every state field."""
     row = {name: getattr(carry.state, name) for name in STATE_FIELDS}
-    row["t"] = carry.monitors.steps_done.astype(carry.state.x.dtype) * dt
+    row["t"] = carry.clock.t
     return row
 
 
 def make_segment(cfg: Config, blocks: int, *, save: bool = True):
-    """``segment(params, carry) -> (carry, rows)``: ``blocks`` blocks in one ``lax.scan``.
+    """``segment(params, carry) -> (carry, rows)``: the next ``blocks`` save times.
 
-    Blocks are skipped with ``lax.cond`` once every run (every member of a member-minor
-    ensemble) has stopped; until then stopped members step as no-ops. Under ``vmap`` the
-    cond becomes a select, which is still correct.
+    RK4: a ``lax.scan`` of blocks, each skipped with ``lax.cond`` once every run (every
+    member of a member-minor ensemble) has stopped; until then stopped members step as
+    no-ops (under ``vmap`` the cond becomes a select, which is still correct).
+    Adaptive: one ``while_loop`` of attempts until every run has passed the segment's last
+    save time or stopped, each save written into a row buffer as it lands (a loop per save
+    time would cost more in control flow than the steps themselves). Rows after a stop
+    repeat the frozen state, as RK4's do.
     """
+    if cfg.adaptive:
+        return _adaptive_segment(cfg, blocks, save=save)
     block = make_block(cfg)
 
     def segment(params: Params, carry: Carry):
         def body(carry, _):
-            mon = carry.monitors
-            stopped = jnp.all((mon.status != RUNNING) | (mon.steps_done >= cfg.num_steps))
+            stopped = jnp.all(finished(cfg, carry))
             carry = jax.lax.cond(stopped, lambda c: c, lambda c: block(params, c), carry)
-            return carry, (saved_row(carry, cfg.dt) if save else None)
+            return carry, (saved_row(carry) if save else None)
 
         return jax.lax.scan(body, carry, None, length=blocks)
+
+    return segment
+
+
+def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
+    attempt = make_attempt(cfg)
+
+    def segment(params: Params, carry: Carry):
+        first = _earliest_save(cfg, carry)
+        end = first + blocks
+
+        def pending(c):
+            return jnp.any(~finished(cfg, c) & (c.clock.next_save < end))
+
+        if not save:
+            return jax.lax.while_loop(pending, lambda c: attempt(params, c), carry), None
+
+        def write(rows, index, row):
+            return jax.tree.map(lambda buf, v: buf.at[index].set(v), rows, row)
+
+        def body(loop):  # save=True is for single runs: `landed` is one flag, a real cond
+            c, rows = loop
+            before = c.clock.next_save
+            c = attempt(params, c)
+            landed = jnp.all(c.clock.next_save > before)
+            rows = jax.lax.cond(
+                landed, lambda r: write(r, jnp.max(before) - first, saved_row(c)), lambda r: r, rows
+            )
+            return c, rows
+
+        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), saved_row(carry))
+        carry, rows = jax.lax.while_loop(lambda loop: pending(loop[0]), body, (carry, empty))
+        filled = jnp.arange(blocks) < carry.clock.next_save - first
+        last = saved_row(carry)
+        rows = jax.tree.map(
+            lambda buf, v: jnp.where(filled.reshape((blocks,) + (1,) * v.ndim), buf, v[None]), rows, last
+        )
+        return carry, rows
 
     return segment
 
@@ -308,11 +573,94 @@ def start(params: Params, *, cfg: Config) -> Carry:
 def rollout(cfg: Config, params: Params, *, save: bool = True):
     """The whole run as one scan: ``(final_carry, rows)``; rows include ``t = 0`` first.
 
-    Pure and traceable: ``jit``, ``vmap`` and ``grad`` compose with it.
+    Pure and traceable: ``jit`` and ``vmap`` compose with it (and ``grad`` for RK4; for the
+    adaptive pairs reverse mode needs :func:`solve`'s bounded scan).
     """
     carry0 = init_carry(cfg, params)
     carry, rows = make_segment(cfg, num_blocks(cfg), save=save)(params, carry0)
     if save:
-        first = saved_row(carry0, cfg.dt)
+        first = saved_row(carry0)
         rows = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rows)
     return carry, rows
+
+
+def max_attempts(cfg: Config) -> int:
+    """Attempts :func:`solve` scans over: ``num_steps`` for RK4, ``max_steps`` adaptive."""
+    return cfg.control.max_steps if cfg.adaptive else cfg.num_steps
+
+
+def solve(
+    cfg: Config,
+    params: Params,
+    *,
+    accumulate: Callable | None = None,
+    loss0=None,
+    checkpoint_every: int | None = 200,
+    locate_events: bool = False,
+    step_wrapper: Callable | None = None,
+) -> Carry:
+    """The whole run as a bounded ``lax.scan`` of :func:`max_attempts` attempts (reverse-mode
+    differentiable, for fixed and adaptive steps alike); attempts after the run finished
+    are skipped by ``lax.cond``.
+
+    ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
+    ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan).
+    ``accumulate``/``loss0``: the loss accumulator (see :func:`make_attempt`).
+    """
+    attempt = make_attempt(cfg, accumulate=accumulate, locate_events=locate_events, step_wrapper=step_wrapper)
+    carry = init_carry(cfg, params, loss0)
+    total = max_attempts(cfg)
+
+    def body(c, _):
+        c = jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, lambda c: attempt(params, c), c)
+        return c, None
+
+    if checkpoint_every is None or checkpoint_every >= total:
+        return jax.lax.scan(body, carry, None, length=total)[0]
+    chunks, rest = divmod(total, checkpoint_every)
+
+    @jax.checkpoint
+    def chunk(c, _):
+        return jax.lax.scan(body, c, None, length=checkpoint_every)[0], None
+
+    carry = jax.lax.scan(chunk, carry, None, length=chunks)[0]
+    if rest:
+        carry = jax.lax.scan(body, carry, None, length=rest)[0]
+    return carry
+
+
+def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int = 20, seed: int = 0):
+    """``dt`` times an estimate of the spectral radius of the closed loop's Jacobian at the
+    carried (last good) state, ``[*B]``: power iteration with ``jax.jvp``.
+
+    RK4's stability region reaches about 2.8 along the negative real axis (and the imaginary
+    axis), so a value well above that says a fixed-step stop is probably the step's.
+    """
+    num_batch = len(batch_shape(params))
+    field = _vector_field(cfg)
+    args = (params, carry.neighbors)
+    t = carry.clock.t
+
+    def norm(tree):
+        return jnp.sqrt(
+            sum(jnp.sum(leaf**2, axis=tuple(range(leaf.ndim - num_batch))) for leaf in jax.tree.leaves(tree))
+        )
+
+    leaves, treedef = jax.tree.flatten(carry.state)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    v = jax.tree.unflatten(
+        treedef, [jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)]
+    )
+
+    def power(_, pair):
+        v, _ = pair
+        size = norm(v)
+        v = jax.tree.map(lambda leaf: leaf / size, v)
+        _, jv = jax.jvp(lambda y: field(t, y, args)[0], (carry.state,), (v,))
+        return jv, norm(jv)
+
+    _, radius = jax.lax.fori_loop(0, iterations, power, (v, norm(v)))
+    return cfg.dt * radius
+
+
+stiffness_hint_jit = jax.jit(stiffness_hint, static_argnames=("cfg", "iterations", "seed"))

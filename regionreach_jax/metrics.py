@@ -14,9 +14,17 @@ keeps no trajectory has the same metrics as a single run. Keys:
 ``min_rho`` ...            ``min_rho``, ``max_alpha``, ``max_beta``, ``max_abs_tau``: run extremes
 ``barrier_crossed``        a pairwise distance reached ``r`` or less
 ``diverged``               a state entry became non-finite or exceeded the threshold
-``event_time``             time of the first event (NaN / ``null``: none)
+``stalled``                adaptive integrators: the step fell below ``dt_min`` (a finite-time
+                           escape, or stiffness the explicit pair cannot pass)
+``event_time``             time of the first event (NaN / ``null``: none); a barrier crossing is
+                           located inside its step
+``event_step_size``        the step size at the event (for ``stalled``: the one below ``dt_min``)
 ``completed``              the run reached ``t_final`` with no event
 ``final_time``             time of the final (last good) state
+``steps``                  accepted steps;  ``rejected_steps``: attempts the error test rejected
+``final_step_size``        the step size the run would take next (``dt`` for RK4)
+``status``                 ``completed``, ``barrier_crossed``, ``diverged``, ``stalled``,
+                           ``max_steps`` (the adaptive step budget ran out before ``t_final``)
 =========================  ====================================================================
 
 "Final" means the last good state: after an event the state is frozen there.
@@ -32,7 +40,7 @@ import numpy as np
 
 from . import integrate, regions
 from .controller import STATE_FIELDS, Config, Params
-from .integrate import BARRIER_CROSSED, DIVERGED, RUNNING, STATUS_NAMES, Carry
+from .integrate import BARRIER_CROSSED, DIVERGED, RUNNING, STALLED, STATUS_NAMES, Carry
 
 FLOAT_KEYS = (
     "min_distance",
@@ -47,20 +55,23 @@ FLOAT_KEYS = (
     "max_abs_tau",
     "event_time",
     "final_time",
+    "event_step_size",
+    "final_step_size",
 )
-BOOL_KEYS = ("barrier_crossed", "diverged", "completed")
+BOOL_KEYS = ("barrier_crossed", "diverged", "stalled", "completed")
+INT_KEYS = ("steps", "rejected_steps")
 
 
 def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
     """Metrics of a finished rollout: ``[*B]`` arrays (plus the event masks, ``[N or F, *B]``)."""
-    state, mon = carry.state, carry.monitors
+    state, mon, clock = carry.state, carry.monitors, carry.clock
     dtype = state.x.dtype
-    t_end = mon.steps_done.astype(dtype) * cfg.dt
+    t_end = clock.t
     x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t_end)
     f = regions.constraint_values(cfg.shapes, params.region, state.x, x0)  # [K, N, *B]
     final_d2, _ = integrate.closest(cfg, params, state.x, carry.neighbors)
     velocity_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=1))  # [N, *B]
-    completed = (mon.status == RUNNING) & (mon.steps_done == cfg.num_steps)
+    completed = (mon.status == RUNNING) & (clock.next_save > integrate.num_blocks(cfg))
     nan = jnp.array(jnp.nan, dtype)
     return {
         "min_distance": jnp.sqrt(mon.min_dist2),
@@ -75,9 +86,14 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
         "max_abs_tau": mon.max_abs_tau,
         "barrier_crossed": mon.status == BARRIER_CROSSED,
         "diverged": mon.status == DIVERGED,
-        "event_time": jnp.where(mon.event_step >= 0, mon.event_step.astype(dtype) * cfg.dt, nan),
+        "stalled": mon.status == STALLED,
+        "event_time": mon.event_time,
+        "event_step_size": mon.event_step_size,
+        "final_step_size": clock.h,
         "completed": completed,
         "final_time": t_end,
+        "steps": mon.steps_done,
+        "rejected_steps": clock.rejected,
         "status": mon.status,
         "event_step": mon.event_step,
         "steps_done": mon.steps_done,
@@ -93,23 +109,32 @@ def summarize_jit(params: Params, carry: Carry, *, cfg: Config) -> dict:
     return summarize(cfg, params, carry)
 
 
+def fixed_dt(cfg: Config) -> float | None:
+    """The step of a fixed-step run (``None`` for adaptive ones): what :func:`to_python` needs."""
+    return None if cfg.adaptive else cfg.dt
+
+
 def to_python(metrics: dict, dt: float | None = None) -> dict:
     """Host-side JSON-ready metrics of ONE run: floats (``None`` for NaN), bools, lists.
 
-    With ``dt``, event and final times are recomputed in double precision from the step
-    counts (a float32 run would otherwise report 0.9600000381 for step 960).
+    With ``dt`` (fixed-step runs, :func:`fixed_dt`), times on the step grid are recomputed in
+    double precision from the step counts (a float32 run would otherwise report 0.9600000381
+    for step 960); a barrier crossing, located inside its step, keeps its own time.
     """
     out = {}
     for key in FLOAT_KEYS:
         value = float(np.asarray(metrics[key]))
         out[key] = None if np.isnan(value) else value
+    for key in INT_KEYS:
+        out[key] = int(np.asarray(metrics[key]))
+    status = int(np.asarray(metrics["status"]))
     if dt is not None:
         event_step = int(np.asarray(metrics["event_step"]))
-        out["event_time"] = event_step * dt if event_step >= 0 else None
+        if event_step >= 0 and status != BARRIER_CROSSED:
+            out["event_time"] = event_step * dt
         out["final_time"] = int(np.asarray(metrics["steps_done"])) * dt
     for key in BOOL_KEYS:
         out[key] = bool(np.asarray(metrics[key]))
-    status = int(np.asarray(metrics["status"]))
     out["status"] = "completed" if out["completed"] else (STATUS_NAMES[status] if status else "incomplete")
     has_event = status != RUNNING
     out["event_robots"] = np.flatnonzero(np.asarray(metrics["event_robots"])).tolist() if has_event else None

@@ -178,7 +178,8 @@ def diagnostics(result, tau, path=None):
 def sweep_map(rows, x_axis, y_axis, metric, path=None, log=None):
     """Heatmap (grid sweeps) or scatter (others) of ``metric`` over two axes.
 
-    Members that diverged or crossed the barrier are drawn distinctly (grey with a marker), and
+    Members that stopped (diverged, crossed the barrier, stalled) are drawn distinctly (grey
+    with a marker), members whose verdict comes from a sweep's adaptive recheck are ringed, and
     a second panel maps when each member stopped (its event time; completed members at t_final).
     """
     for key in (x_axis, y_axis, metric):
@@ -188,6 +189,7 @@ def sweep_map(rows, x_axis, y_axis, metric, path=None, log=None):
     ys = np.array([float(r[y_axis]) for r in rows])
     values = np.array([np.nan if r[metric] in (None, "") else float(r[metric]) for r in rows])
     bad = np.array([r["status"] != "completed" for r in rows])
+    rechecked = np.array([str(r.get("rechecked", "")) == "True" for r in rows])
     stop = np.array(
         [
             float(r["event_time"]) if r["event_time"] not in (None, "") else float(r["final_time"])
@@ -230,6 +232,18 @@ def sweep_map(rows, x_axis, y_axis, metric, path=None, log=None):
         axes[0].legend(fontsize=8)
         sc = axes[1].scatter(xs, ys, c=stop, s=12, cmap="magma")
         fig.colorbar(sc, ax=axes[1], label="stop time [s] (event or t_final)")
+    if rechecked.any():  # verdicts that come from the adaptive rerun, not RK4
+        for ax in axes:
+            ax.scatter(
+                xs[rechecked],
+                ys[rechecked],
+                s=30,
+                facecolors="none",
+                edgecolors="deepskyblue",
+                linewidths=0.8,
+                label=f"rechecked adaptively ({rechecked.sum()})",
+            )
+        axes[1].legend(fontsize=8, loc="upper right")
     for ax in axes:
         ax.set_xlabel(x_axis)
         ax.set_ylabel(y_axis)

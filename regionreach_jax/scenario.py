@@ -37,6 +37,7 @@ from .controller import (
     Modifications,
     Params,
 )
+from .solvers import SOLVERS, StepControl
 
 PAPER_X0 = [
     [-1.0, 1.0],
@@ -301,8 +302,15 @@ def resolve(data: dict) -> dict:
         "divergence_threshold": opt.number("divergence_threshold", 1e8, positive=True),
         "interactions": opt.string("interactions", "auto", INTERACTIONS),
         "skin": opt.number("skin", 0.0, nonnegative=True),
+        "integrator": opt.string("integrator", "rk4", tuple(SOLVERS)),
+        "rtol": opt.number("rtol", StepControl.rtol, positive=True),
+        "atol": opt.number("atol", StepControl.atol, positive=True),
+        "dt_min": opt.number("dt_min", StepControl.dt_min, positive=True),
+        "dt_max": opt.number("dt_max", StepControl.dt_max, positive=True),
+        "max_steps": opt.number("max_steps", StepControl.max_steps, positive=True, integer=True),
     }
     opt.finish()
+    _check_integrator(out["options"], n)
 
     mod = top.table("modifications")
     mods = {
@@ -341,6 +349,23 @@ def resolve(data: dict) -> dict:
     _check_initial_separation(np.asarray(x0), r)
     _graph_from_resolved(out)  # connectivity and pinning
     return out
+
+
+def _check_integrator(options: dict, num_robots: int) -> None:
+    if options["dt_min"] >= options["dt_max"]:
+        raise ValueError(
+            f"options.dt_min: {options['dt_min']} must be below options.dt_max = {options['dt_max']}"
+        )
+    if SOLVERS[options["integrator"]] is None:
+        return
+    interactions = options["interactions"]
+    if interactions == "neighbor-list" or (interactions == "auto" and num_robots >= AUTO_NEIGHBOR_LIST_FROM):
+        raise ValueError(
+            f"options.integrator: {options['integrator']!r} runs on all pairs; the neighbour list "
+            "(options.interactions, 'auto' from "
+            f"{AUTO_NEIGHBOR_LIST_FROM} robots) is rebuilt on fixed RK4 steps only: use integrator = 'rk4' "
+            "or interactions = 'all-pairs'"
+        )
 
 
 def _check_initial_separation(x0: np.ndarray, r: float) -> None:
@@ -444,7 +469,18 @@ class Scenario:
             save_every=d["save_every"],
             interactions=interactions,
             capacity=capacity if interactions == "neighbor-list" else None,
+            integrator=d["options"]["integrator"],
+            control=self.step_control(),
         )
+
+    def step_control(self) -> StepControl:
+        """The adaptive controller's settings (the defaults for RK4, so that tolerances
+        written in an RK4 scenario never change its compile)."""
+        opt = self.data["options"]
+        if SOLVERS[opt["integrator"]] is None:
+            return StepControl()
+        keys = ("rtol", "atol", "dt_min", "dt_max", "max_steps")
+        return StepControl(**{k: opt[k] for k in keys})
 
     def params(self, dtype=None) -> Params:
         """The numeric side as arrays of ``dtype`` (default: JAX's default float)."""

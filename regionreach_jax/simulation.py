@@ -107,10 +107,10 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
     segments = min(_TARGET_SEGMENTS, total_blocks)
     blocks = -(-total_blocks // segments)
     carry = integrate.start(params, cfg=cfg)
-    rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry, cfg.dt))]
+    rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry))]
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
-    while int(carry.monitors.steps_done) < cfg.num_steps:
+    while not bool(integrate.finished(cfg, carry)):
         start = carry
         carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks)
         while carry.neighbors is not None and bool(carry.neighbors.overflow):
@@ -120,7 +120,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
             carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks)
         rows.append(jax.tree.map(np.asarray, seg_rows))
         status = int(carry.monitors.status)
-        now = float(carry.monitors.steps_done) * cfg.dt
+        now = float(carry.clock.t)
         if bar is not None:
             bar.update(now - done_time)
             bar.set_postfix_str(integrate.STATUS_NAMES[status] if status else "running")
@@ -132,7 +132,8 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
     trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     keep = np.concatenate([[True], np.diff(trajectory["t"]) > 0])
     trajectory = {k: v[keep] for k, v in trajectory.items()}
-    result_metrics = metrics.to_python(metrics.summarize_jit(params, carry, cfg=cfg), dt=cfg.dt)
+    summary = metrics.summarize_jit(params, carry, cfg=cfg)
+    result_metrics = metrics.to_python(summary, dt=metrics.fixed_dt(cfg))
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory)
 
 
@@ -161,6 +162,18 @@ def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | N
         return (
             f"collision barrier crossed at {when}: robots {robots} came within r "
             f"(min distance {run_metrics['min_distance']:.4g})"
+        )
+    if run_metrics["status"] == "stalled":
+        return (
+            f"stalled at {when}: the adaptive step fell to {run_metrics['event_step_size']:.3g} s, "
+            f"below options.dt_min (robots {robots} carry the largest local error): the solution "
+            "is escaping in finite time, or is too stiff for an explicit pair"
+        )
+    if run_metrics["status"] == "max_steps":
+        attempts = run_metrics["steps"] + run_metrics["rejected_steps"]
+        return (
+            f"stopped at {when} after options.max_steps = {attempts} step attempts, before "
+            f"t_final (step size {run_metrics['final_step_size']:.3g} s)"
         )
     values = run_metrics.get("event_values") or {}
     ran_away = ", ".join(f"{k} {_fmt(values[k])}" for k in run_metrics["event_fields"])
@@ -239,9 +252,17 @@ def theorem_condition(scenario: Scenario) -> dict:
 def summary_lines(result: Result) -> list[str]:
     """The CLI's printed summary."""
     m = result.metrics
+    cfg = result.config
+    if cfg.adaptive:
+        stepping = (
+            f"{cfg.integrator} (rtol = {cfg.control.rtol:g}, atol = {cfg.control.atol:g}): "
+            f"{m['steps']} steps, {m['rejected_steps']} rejected"
+        )
+    else:
+        stepping = f"RK4, dt = {cfg.dt:g}"
     lines = [
-        f"scenario {result.scenario.name!r}: N = {result.config.num_robots}, "
-        f"t_final = {result.config.num_steps * result.config.dt:g} s, dt = {result.config.dt:g}"
+        f"scenario {result.scenario.name!r}: N = {cfg.num_robots}, "
+        f"t_final = {cfg.num_steps * cfg.dt:g} s, {stepping}"
     ]
     if m["completed"]:
         lines.append(f"completed t = {m['final_time']:.4g} s without events")

@@ -52,6 +52,9 @@ class SweepSpec:
       source: the sweep file's text (saved beside the results).
       ic: initial-condition perturbation settings (``perturbations``, ``x_scale``,
         ``v_scale``, ``seed``); member values of the ``initial_conditions`` axis index them.
+      recheck: ``None``, or the adaptive integrator's options (``integrator``, ``rtol``,
+        ``atol``, ``dt_min``, ``dt_max``, ``max_steps``) with which every member that stops
+        under RK4 is rerun; its verdict then is the member's ``status``.
     """
 
     base: Scenario
@@ -59,6 +62,11 @@ class SweepSpec:
     num_members: int
     source: str
     ic: dict
+    recheck: dict | None = None
+
+    def recheck_scenario(self) -> Scenario:
+        """The base with the recheck's adaptive integrator (``recheck`` must be set)."""
+        return self.base.replace(**{f"options.{k}": v for k, v in self.recheck.items()})
 
     def member_overrides(self, index: int) -> dict:
         return {key: values[index] for key, values in self.axes.items() if key != IC_AXIS}
@@ -121,7 +129,7 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
       ValueError: naming the offending key (unknown field, empty axis, bad count, a value
         that makes the scenario invalid, an axis that changes the static structure).
     """
-    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions"}
+    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions", "recheck"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown sweep key (known: {sorted(known)})")
@@ -165,7 +173,10 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
         if IC_AXIS in axes:
             axes[IC_AXIS] = [int(i) for i in rng.integers(0, ic["perturbations"], samples)]
     num = len(next(iter(axes.values())))
-    spec = SweepSpec(base=base, axes=axes, num_members=num, source=source, ic=dict(ic, seed=seed))
+    recheck = _parse_recheck(data.get("recheck", False), base)
+    spec = SweepSpec(
+        base=base, axes=axes, num_members=num, source=source, ic=dict(ic, seed=seed), recheck=recheck
+    )
     for key in axes:  # validate each axis' values once through the scenario checks
         if key == IC_AXIS:
             continue
@@ -179,6 +190,45 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
             except ValueError as err:
                 raise ValueError(f"axes.{key}: value {json.loads(value)!r} is invalid: {err}") from None
     return spec
+
+
+RECHECK_DEFAULTS = {"integrator": "tsit5", "rtol": 1e-8, "atol": 1e-10, "dt_min": 1e-10, "max_steps": 500_000}
+"""The recheck's adaptive integrator unless the sweep file's ``[recheck]`` table says otherwise."""
+
+
+def _parse_recheck(value, base: Scenario) -> dict | None:
+    """``recheck = true | false`` or a table of adaptive-integrator options."""
+    if value is False:
+        return None
+    if value is True:
+        value = {}
+    if not isinstance(value, dict):
+        raise ValueError(f"recheck: expected true, false or a table of integrator options, got {value!r}")
+    known = {"integrator", "rtol", "atol", "dt_min", "dt_max", "max_steps"}
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise ValueError(f"recheck.{unknown[0]}: unknown key (known: {sorted(known)})")
+    if base.config().adaptive:
+        raise ValueError(
+            f"recheck: the base already runs the adaptive integrator {base.data['options']['integrator']!r}; "
+            "a recheck reruns fixed-step RK4 stops (set options.integrator = 'rk4' or drop recheck)"
+        )
+    options = dict(RECHECK_DEFAULTS, **value)
+    try:
+        checked = base.replace(**{f"options.{k}": v for k, v in options.items()})
+    except ValueError as err:
+        raise ValueError(f"recheck: {err}") from None
+    if not checked.config().adaptive:
+        raise ValueError(
+            f"recheck.integrator: {options['integrator']!r} is not adaptive (use tsit5 or dopri5)"
+        )
+    return options
+
+
+def with_recheck(spec: SweepSpec, options: dict | bool = True) -> SweepSpec:
+    """``spec`` with the recheck on (``options``: a table as in a sweep file's ``[recheck]``)."""
+    recheck = _parse_recheck(options, spec.base)
+    return dataclasses.replace(spec, recheck=recheck)
 
 
 def _flatten(table: dict, prefix: str = "") -> dict:
@@ -349,7 +399,14 @@ def _pad_members(params: Params, total: int) -> Params:
     return jax.tree.map(pad, params)
 
 
-def run_members(cfg: Config, params: Params, *, segments: int = 10, block_size: int = MEMBER_BLOCK) -> dict:
+def run_members(
+    cfg: Config,
+    params: Params,
+    *,
+    segments: int = 10,
+    block_size: int = MEMBER_BLOCK,
+    stiffness: bool = False,
+) -> dict:
     """Run a member-minor ensemble to the end (or until every member stopped).
 
     The physics is written for trailing ensemble axes, so this is the single-run code with
@@ -359,8 +416,13 @@ def run_members(cfg: Config, params: Params, *, segments: int = 10, block_size: 
     whose members have all stopped skips its remaining steps, and the host stops stepping
     once every member has stopped.
 
+    Adaptive integrators run through the same code: every member keeps its own time and step
+    size and finishes on its own (a member block's wall time is its slowest member's).
+
     Returns:
-      metrics with a trailing member axis (one entry per member given).
+      metrics with a trailing member axis (one entry per member given); with ``stiffness``
+      also ``stiffness_hint``, ``dt`` times the Jacobian's estimated spectral radius at each
+      member's last good state (:func:`integrate.stiffness_hint`).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     devices = jax.local_devices()[:batch]  # fewer members than devices: one each
@@ -377,10 +439,12 @@ def run_members(cfg: Config, params: Params, *, segments: int = 10, block_size: 
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
         carry = _ensemble_segment(params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
-        mon = carry.monitors  # reading it blocks: no pile-up of dispatched segments
-        if bool(jnp.all((mon.status != integrate.RUNNING) | (mon.steps_done >= cfg.num_steps))):
+        # Reading the flags blocks: no pile-up of dispatched segments.
+        if bool(jnp.all(integrate.finished(cfg, carry))):
             break
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
+    if stiffness:
+        summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
     return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
 
 
@@ -403,8 +467,16 @@ def default_chunk_size(num_members: int, num_robots: int, num_devices: int) -> i
 
 
 COLUMNS_TAIL = (
-    list(metrics.FLOAT_KEYS) + list(metrics.BOOL_KEYS) + ["event_robots", "event_fields", STATUS_COLUMN]
+    list(metrics.FLOAT_KEYS)
+    + list(metrics.INT_KEYS)
+    + list(metrics.BOOL_KEYS)
+    + ["event_robots", "event_fields", STATUS_COLUMN]
 )
+RECHECK_COLUMNS = ("rk4_status", "rk4_event_time", "stiffness_hint", "rechecked")
+"""Extra columns of a rechecked sweep: RK4's own verdict and event time, ``dt`` times the
+Jacobian's estimated spectral radius at RK4's last good state (RK4 is stable up to about
+2.8), and whether the member was rerun with the adaptive integrator."""
+RK4_STOPS = ("diverged", "barrier_crossed")
 
 
 def _axis_cell(value):
@@ -481,17 +553,7 @@ def sweep(
         else:
             if max_chunks is not None and new_chunks >= max_chunks:
                 break
-            padded = indices + [indices[0]] * (chunk - len(indices))  # one shape: one compile
-            batched = run_members(cfg, member_params(spec, padded, dtype))
-            chunk_rows = []
-            for i, m in zip(indices, metric_rows(batched, cfg.dt)):
-                row = {"member": i}
-                row.update({k: _axis_cell(v[i]) for k, v in spec.axes.items()})
-                row.update({k: m[k] for k in COLUMNS_TAIL if k not in ("event_robots", "event_fields")})
-                row["event_robots"] = " ".join(map(str, m["event_robots"] or []))
-                row["event_fields"] = " ".join(m["event_fields"] or [])
-                row[STATUS_COLUMN] = m["status"]
-                chunk_rows.append(row)
+            chunk_rows = run_chunk_rows(spec, indices, chunk, dtype)
             if path is not None:
                 tmp = path.with_suffix(".tmp")
                 tmp.write_text(json.dumps(chunk_rows))
@@ -510,9 +572,74 @@ def sweep(
     return rows
 
 
+def _member_row(spec: SweepSpec, index: int, m: dict) -> dict:
+    row = {"member": index}
+    row.update({k: _axis_cell(v[index]) for k, v in spec.axes.items()})
+    row.update({k: m[k] for k in COLUMNS_TAIL if k not in ("event_robots", "event_fields")})
+    row["event_robots"] = " ".join(map(str, m["event_robots"] or []))
+    row["event_fields"] = " ".join(m["event_fields"] or [])
+    row[STATUS_COLUMN] = m["status"]
+    return row
+
+
+def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> list[dict]:
+    """The result rows of members ``indices`` (run as one batch of ``chunk`` members: one
+    shape, one compile). With ``spec.recheck`` the members that stopped under RK4 are rerun,
+    batched the same way, with the adaptive integrator, and its verdict becomes ``status``."""
+    cfg = spec.base.config()
+    padded = indices + [indices[0]] * (chunk - len(indices))
+    params = member_params(spec, padded, dtype)
+    batched = run_members(cfg, params, stiffness=spec.recheck is not None)
+    rows = [_member_row(spec, i, m) for i, m in zip(indices, metric_rows(batched, metrics.fixed_dt(cfg)))]
+    if spec.recheck is None:
+        return rows
+    for row, hint in zip(rows, batched["stiffness_hint"]):
+        row.update(
+            rk4_status=row[STATUS_COLUMN],
+            rk4_event_time=row["event_time"],
+            stiffness_hint=float(hint) if row[STATUS_COLUMN] in RK4_STOPS else None,
+            rechecked=False,
+        )
+    stops = [k for k, row in enumerate(rows) if row[STATUS_COLUMN] in RK4_STOPS]
+    if stops:
+        recheck_cfg = spec.recheck_scenario().config()
+        batch = _recheck_batch(chunk)
+        for begin in range(0, len(stops), batch):
+            group = stops[begin : begin + batch]
+            members = [indices[k] for k in group]
+            members += [members[-1]] * (batch - len(members))
+            rerun = run_members(recheck_cfg, member_params(spec, members, dtype))
+            for k, m in zip(group, metric_rows(rerun, None)):
+                rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
+                rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
+    return rows
+
+
+def _recheck_batch(chunk: int) -> int:
+    """Members per recheck batch: a whole number of member blocks on every device (one
+    compile for every recheck of a sweep), at most the chunk size."""
+    devices = len(jax.local_devices())
+    return min(chunk, devices * MEMBER_BLOCK)
+
+
+def recheck_summary(rows: list[dict]) -> dict:
+    """How a recheck changed the verdicts: counts by ``(rk4_status, status)`` for rechecked rows."""
+    changes: dict = {}
+    for row in rows:
+        if row.get("rechecked") in (True, "True"):
+            key = f"{row['rk4_status']} -> {row[STATUS_COLUMN]}"
+            changes[key] = changes.get(key, 0) + 1
+    rechecked = sum(changes.values())
+    changed = sum(n for key, n in changes.items() if key.split(" -> ")[0] != key.split(" -> ")[1])
+    return {"rechecked": rechecked, "changed": changed, "transitions": changes}
+
+
 def _prepare_output(spec: SweepSpec, out: pathlib.Path, chunk: int) -> pathlib.Path:
     out.mkdir(parents=True, exist_ok=True)
-    fingerprint = hashlib.sha256((spec.source + spec.base.to_toml() + f"chunk={chunk}").encode()).hexdigest()
+    recheck = json.dumps(spec.recheck, sort_keys=True)
+    fingerprint = hashlib.sha256(
+        (spec.source + spec.base.to_toml() + f"chunk={chunk}" + f"recheck={recheck}").encode()
+    ).hexdigest()
     state = out / "sweep_state.json"
     if state.exists():
         previous = json.loads(state.read_text())
@@ -550,10 +677,19 @@ def write_table(rows: list[dict], path) -> None:
 
 
 def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", top: int = 5) -> list[str]:
-    counts = {
-        s: sum(r[STATUS_COLUMN] == s for r in rows) for s in ("completed", "diverged", "barrier_crossed")
-    }
+    names = list(integrate.STATUS_NAMES.values())
+    counts = {s: sum(r[STATUS_COLUMN] == s for r in rows) for s in names}
+    counts = {s: n for s, n in counts.items() if n or s in ("completed", "diverged", "barrier_crossed")}
     lines = [f"{len(rows)} members: " + ", ".join(f"{n} {s}" for s, n in counts.items())]
+    if rows and "rechecked" in rows[0]:
+        summary = recheck_summary(rows)
+        rk4 = {s: sum(r["rk4_status"] == s for r in rows) for s in RK4_STOPS}
+        lines.append(
+            f"recheck: {summary['rechecked']} RK4 stops ({rk4['diverged']} diverged, "
+            f"{rk4['barrier_crossed']} barrier crossed) rerun adaptively; "
+            f"{summary['changed']} verdicts changed"
+            + "".join(f"; {key}: {n}" for key, n in sorted(summary["transitions"].items()))
+        )
     done = [r for r in rows if r[STATUS_COLUMN] == "completed" and r[metric] is not None]
     if done:
         lines.append(f"best completed members by {metric}:")
@@ -566,4 +702,13 @@ def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", to
     return lines
 
 
-__all__ = ["SweepSpec", "parse_sweep", "load_sweep", "sweep", "member_scenario", "summary_lines"]
+__all__ = [
+    "SweepSpec",
+    "parse_sweep",
+    "load_sweep",
+    "sweep",
+    "with_recheck",
+    "member_scenario",
+    "recheck_summary",
+    "summary_lines",
+]

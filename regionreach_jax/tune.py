@@ -1,8 +1,9 @@
 """Gradient-based gain tuning through the whole rollout: ``tune(spec) -> TuneResult``.
 
-The loss is carried through the RK4 rollout as running integrals (no saved trajectory), so
-its gradient is one reverse pass over a ``lax.scan``. Memory stays bounded on long horizons
-by a nested scan whose chunks are ``jax.checkpoint``-ed (recomputed in the backward pass).
+The loss is carried through the time-stepping core (``integrate.solve``) as running
+integrals (no saved trajectory), so its gradient is one reverse pass over a ``lax.scan``.
+Memory stays bounded on long horizons by a nested scan whose chunks are
+``jax.checkpoint``-ed (recomputed in the backward pass).
 
 Loss (weights and window are settings, see :class:`LossSettings`)::
 
@@ -37,9 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from . import collision, regions
-from .controller import Config, Params, closed_loop, initial_state
-from .integrate import rk4
+from . import integrate, regions
+from .controller import Config, Params
 from .scenario import MODIFICATION_NUMBERS, Scenario
 from .sweep import base_scenario, perturbed_initial_conditions, read_toml
 
@@ -148,15 +148,15 @@ def set_value(params: Params, key: str, value) -> Params:
 
 
 def _nonfinite_safe(step):
-    """``step(t, y, params)`` whose backward pass is zero where its output is non-finite, so
-    a diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients."""
+    """``step(*args)`` whose backward pass is zero where its output is non-finite, so a
+    diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients."""
 
     @jax.custom_vjp
-    def safe(t, y, params):
-        return step(t, y, params)
+    def safe(*args):
+        return step(*args)
 
-    def fwd(t, y, params):
-        out, vjp = jax.vjp(step, t, y, params)
+    def fwd(*args):
+        out, vjp = jax.vjp(step, *args)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(out)]))
         return out, (vjp, finite)
 
@@ -182,37 +182,26 @@ def soft_min_distance(x, width):
 
 def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None = 200, safe_backward=True):
     """``loss(params) -> (loss, terms)`` for one run (``terms``: each weighted term, ``L``,
-    ``completed`` and ``t_stop``). ``checkpoint_every``: steps per ``jax.checkpoint``-ed
-    chunk of the nested scan (``None``: a plain scan that stores every step).
-    ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``)."""
+    ``completed`` and ``t_stop``).
+
+    The rollout is :func:`regionreach_jax.integrate.solve`, the time-stepping core that
+    ``simulate`` and the sweeps run, with the loss terms as its accumulator; the guards
+    (divergence, barrier, freezing) are the core's. RK4 scans ``num_steps`` attempts, the
+    adaptive pairs at most ``options.max_steps``. ``checkpoint_every``: attempts per
+    ``jax.checkpoint``-ed chunk (``None``: a plain scan that stores every attempt).
+    ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``).
+    """
     if cfg.uses_neighbor_list:
         raise ValueError(
             "options.interactions: the tuner differentiates all-pairs runs; set it to 'all-pairs'"
         )
-    field = closed_loop(cfg)
-    step = rk4(field, cfg.dt)
-    if safe_backward:
-        step = _nonfinite_safe(step)
-    num_steps = cfg.num_steps
-    t_final = num_steps * cfg.dt
+    t_final = cfg.num_steps * cfg.dt
     window = min(settings.window, t_final)
 
-    def one_step(params, carry, k):
-        state, alive, acc, steps_alive = carry
-        dtype = state.x.dtype
-        t = k.astype(dtype) * cfg.dt
-        new, aux = step(t, state, params)
-        d2, _ = collision.closest_pairs(new.x, params.r**2)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(new)]))
-        small = jnp.all(
-            jnp.stack(
-                [jnp.all(jnp.abs(leaf) <= params.divergence_threshold) for leaf in jax.tree.leaves(new)]
-            )
-        )
-        ok = finite & small & (d2 > params.r**2)
+    def rates(t, state, aux, params):
         x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
         unit_l = dataclasses.replace(params.region, l=jnp.ones_like(params.region.l))
-        rates = {
+        return {
             "violation": jnp.sum(regions.potential(cfg.shapes, unit_l, state.x, x0)),
             "velocity": jnp.where(t >= t_final - window - 0.5 * cfg.dt, 1.0 / window, 0.0)
             * jnp.sum((state.v - xd0) ** 2),
@@ -221,45 +210,26 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
                 (params.r - soft_min_distance(state.x, settings.safety_width)) / settings.safety_width
             ),
         }
-        # Left-point rule on the steps the run actually took (a stopped run accrues nothing more).
-        acc = {name: acc[name] + jnp.where(alive, cfg.dt * rates[name], 0.0) for name in TERMS}
-        take = alive & ok
-        state = jax.tree.map(lambda a, b: jnp.where(take, a, b), new, state)
-        return (state, take, acc, steps_alive + take.astype(jnp.int32)), None
-
-    def rollout(params):
-        state = initial_state(params)
-        zero = jnp.zeros((), state.x.dtype)
-        carry = (state, jnp.array(True), {name: zero for name in TERMS}, jnp.zeros((), jnp.int32))
-        ks = jnp.arange(num_steps)
-        body = functools.partial(one_step, params)
-        if checkpoint_every is None or checkpoint_every >= num_steps:
-            carry, _ = jax.lax.scan(body, carry, ks)
-            return carry
-        chunks, rest = divmod(num_steps, checkpoint_every)
-
-        @jax.checkpoint
-        def chunk(carry, ks_chunk):
-            carry, _ = jax.lax.scan(body, carry, ks_chunk)
-            return carry, None
-
-        carry, _ = jax.lax.scan(
-            chunk, carry, ks[: chunks * checkpoint_every].reshape(chunks, checkpoint_every)
-        )
-        if rest:
-            carry, _ = jax.lax.scan(body, carry, ks[chunks * checkpoint_every :])
-        return carry
 
     def loss(params):
-        _, alive, acc, steps_alive = rollout(params)
+        zero = jnp.zeros((), params.gamma.dtype)
+        carry = integrate.solve(
+            cfg,
+            params,
+            accumulate=rates,
+            loss0={name: zero for name in TERMS},
+            checkpoint_every=checkpoint_every,
+            step_wrapper=_nonfinite_safe if safe_backward else None,
+        )
+        completed = (carry.monitors.status == integrate.RUNNING) & integrate.finished(cfg, carry)
         weights = {name: getattr(settings, name) for name in TERMS}
-        terms = {name: weights[name] * acc[name] for name in TERMS}
+        terms = {name: weights[name] * carry.loss[name] for name in TERMS}
         total = sum(terms.values())
         squashed = total / (1.0 + total / settings.cap)
-        t_stop = steps_alive.astype(total.dtype) * cfg.dt
+        t_stop = carry.clock.t
         stopped = settings.cap * (2.0 - t_stop / t_final) + squashed
-        value = jnp.where(alive, squashed, stopped)
-        return value, terms | {"L": total, "completed": alive, "t_stop": t_stop}
+        value = jnp.where(completed, squashed, stopped)
+        return value, terms | {"L": total, "completed": completed, "t_stop": t_stop}
 
     return loss
 

@@ -82,7 +82,7 @@ def test_matches_numpy_model_on_other_options(paper, overrides):
 def test_scan_rollout_equals_python_loop_of_steps(paper_short):
     cfg, params = paper_short.config(), paper_short.params()
     carry, rows = jax.jit(lambda p: integrate.rollout(cfg, p))(params)
-    step = jax.jit(integrate.make_step(cfg))
+    step = jax.jit(integrate.make_attempt(cfg))
     loop = integrate.init_carry(cfg, params)
     for _ in range(cfg.num_steps):
         loop = step(params, loop)
@@ -245,7 +245,10 @@ def test_barrier_crossing_flag():
     assert m["barrier_crossed"] and not m["diverged"] and not m["completed"]
     assert m["event_robots"] == [0, 1]
     assert m["min_distance"] <= 0.1
-    assert m["event_time"] == pytest.approx(1e-3)
+    # Located inside the first step: after the straight-line time (0.6 - 0.1) / 550 (the
+    # barrier force only brakes), before the step's end.
+    assert 0.5 / 550 < m["event_time"] < 1e-3
+    assert m["final_time"] == 0.0  # frozen at the last good state
 
 
 def test_completed_run_metrics_static_region():

@@ -1,0 +1,228 @@
+"""Solvers and step-size control over pytrees (no model inside: any ``f(t, y, args)``).
+
+* :func:`rk4`: classic fourth-order Runge-Kutta with a fixed step.
+* :data:`TSIT5`, :data:`DOPRI5`: explicit FSAL 5(4) pairs with an embedded error estimate,
+  stepped by :func:`embedded_step`.
+* :class:`StepControl`, :func:`error_ratio`, :func:`next_step_size`: the PI step-size
+  controller, kept apart from the solvers (as diffrax keeps its step-size controllers).
+
+:data:`SOLVERS` maps ``options.integrator`` to a tableau (``None``: fixed-step RK4); it is the
+one place that names them. Arrays may carry trailing ensemble axes ``*B``: the step size,
+the error ratio and the controller are then per member.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+
+def rk4(vector_field, dt):
+    """Classic fourth-order Runge-Kutta step over pytrees.
+
+    Args:
+      vector_field: ``f(t, y, args) -> (dy/dt, aux)`` with ``dy/dt`` shaped like ``y``.
+      dt: step size.
+
+    Returns:
+      ``step(t, y, args) -> (y_next, aux)``, ``aux`` from the first stage (at ``(t, y)``).
+    """
+
+    def axpy(a, x, y):
+        return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+    def step(t, y, args):
+        k1, aux = vector_field(t, y, args)
+        k2, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k1, y), args)
+        k3, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k2, y), args)
+        k4, _ = vector_field(t + dt, axpy(dt, k3, y), args)
+        y_next = jax.tree.map(
+            lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
+        )
+        return y_next, aux
+
+    return step
+
+
+# ----------------------------------------------------------------------------- embedded pairs
+
+
+@dataclasses.dataclass(frozen=True)
+class Tableau:
+    """An explicit FSAL Runge-Kutta pair: stages 1..s-1 from ``a``, the solution from ``b``,
+    and stage ``s`` at ``(t + h, y_new)`` (the next step's first stage).
+
+    Attributes:
+      name: registry name.
+      c: ``[s]`` stage times.   a: rows 2..s-1 of the lower-triangular matrix.
+      b: ``[s-1]`` solution weights.   b_error: ``[s]`` ``b - b_hat`` (the error estimate).
+      order: order of the error estimate plus one (5 for a 5(4) pair; the controller's ``q``).
+    """
+
+    name: str
+    c: tuple[float, ...]
+    a: tuple[tuple[float, ...], ...]
+    b: tuple[float, ...]
+    b_error: tuple[float, ...]
+    order: int
+
+
+# Tsitouras, "Runge-Kutta pairs of order 5(4) satisfying only the first column simplifying
+# assumption", Comput. Math. Appl. 62 (2011), Table 1.
+_TSIT5_B = (
+    0.09646076681806523,
+    0.01,
+    0.4798896504144996,
+    1.379008574103742,
+    -3.290069515436081,
+    2.324710524099774,
+)
+_TSIT5_B_HAT = (
+    0.09468075576583946,
+    0.009183565540343254,
+    0.4877705284247616,
+    1.234297566930479,
+    -2.707712349983525,
+    1.866628418170587,
+    1.0 / 66.0,
+)
+TSIT5 = Tableau(
+    name="tsit5",
+    c=(0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0),
+    a=(
+        (0.161,),
+        (-0.008480655492356989, 0.335480655492357),
+        (2.897153057105493, -6.359448489975075, 4.3622954328695815),
+        (5.325864828439257, -11.748883564062828, 7.4955393428898365, -0.09249506636175525),
+        (
+            5.86145544294642,
+            -12.92096931784711,
+            8.159367898576159,
+            -0.071584973281401,
+            -0.028269050394068383,
+        ),
+    ),
+    b=_TSIT5_B,
+    b_error=tuple(b - bh for b, bh in zip(_TSIT5_B + (0.0,), _TSIT5_B_HAT)),
+    order=5,
+)
+
+# Dormand & Prince, "A family of embedded Runge-Kutta formulae", J. Comput. Appl. Math. 6 (1980).
+_DOPRI5_B = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
+_DOPRI5_B_HAT = (5179 / 57600, 0.0, 7571 / 16695, 393 / 640, -92097 / 339200, 187 / 2100, 1 / 40)
+DOPRI5 = Tableau(
+    name="dopri5",
+    c=(0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0),
+    a=(
+        (1 / 5,),
+        (3 / 40, 9 / 40),
+        (44 / 45, -56 / 15, 32 / 9),
+        (19372 / 6561, -25360 / 2187, 64448 / 6561, -212 / 729),
+        (9017 / 3168, -355 / 33, 46732 / 5247, 49 / 176, -5103 / 18656),
+    ),
+    b=_DOPRI5_B,
+    b_error=tuple(b - bh for b, bh in zip(_DOPRI5_B + (0.0,), _DOPRI5_B_HAT)),
+    order=5,
+)
+
+SOLVERS = {"rk4": None, "tsit5": TSIT5, "dopri5": DOPRI5}
+"""``options.integrator`` -> its tableau (``None``: fixed-step RK4)."""
+ADAPTIVE = tuple(name for name, tableau in SOLVERS.items() if tableau is not None)
+
+
+def _combine(y, h, weights, ks):
+    """``y + h Σ_j w_j k_j`` leaf by leaf (zero weights skipped); ``h`` is ``[*B]``."""
+
+    def leaf(yi, *ki):
+        acc = None
+        for w, k in zip(weights, ki):
+            if w != 0.0:
+                acc = w * k if acc is None else acc + w * k
+        return yi if acc is None else yi + h * acc
+
+    return jax.tree.map(leaf, y, *ks)
+
+
+def embedded_step(tableau: Tableau, vector_field):
+    """One step of an FSAL pair.
+
+    Returns:
+      ``step(t, y, h, args, k1) -> (y_new, error, k_last, aux_last)``: the solution, the
+      error estimate (a :class:`State`-shaped pytree), and the last stage's rate and aux at
+      ``(t + h, y_new)``, which are the next step's ``k1`` once it is accepted.
+    """
+
+    def step(t, y, h, args, k1):
+        ks = [k1]
+        for ci, row in zip(tableau.c[1:-1], tableau.a):
+            yi = _combine(y, h, row, ks)
+            ks.append(vector_field(t + ci * h, yi, args)[0])
+        y_new = _combine(y, h, tableau.b, ks)
+        k_last, aux_last = vector_field(t + h, y_new, args)
+        ks.append(k_last)
+        zero = jax.tree.map(jnp.zeros_like, y)
+        error = _combine(zero, h, tableau.b_error, ks)
+        return y_new, error, k_last, aux_last
+
+    return step
+
+
+# ----------------------------------------------------------------------------- step-size control
+
+
+@dataclasses.dataclass(frozen=True)
+class StepControl:
+    """Settings of the PI controller (static: part of :class:`~regionreach_jax.controller.Config`).
+
+    A step is accepted when ``|error| / (atol + rtol max(|y|, |y_new|))`` is at most 1 in every
+    state entry of its run (or member). Then
+    ``h_next = h * clip(safety ratio^-k_I prev^k_P, factor_min, factor_max)`` with
+    ``k_P = 0.2 / q``, ``k_I = 1 / q - 0.75 k_P`` (Hairer's DOPRI5 choice, ``q`` the pair's
+    order); after a rejection ``h_next = h * clip(safety ratio^(-1/q), factor_min, 1)``.
+    """
+
+    rtol: float = 1e-6
+    atol: float = 1e-9
+    dt_min: float = 1e-10
+    dt_max: float = 0.1
+    max_steps: int = 1_000_000
+    safety: float = 0.9
+    factor_min: float = 0.2
+    factor_max: float = 10.0
+
+
+def error_ratio(error, y, y_new, control: StepControl, num_batch: int):
+    """Largest scaled error ``|e| / (atol + rtol max(|y|, |y_new|))`` over every state entry of
+    a run, ``[*B]`` (``inf`` where it is not finite).
+
+    The max norm, not the RMS norm of scipy and diffrax: an RMS over all robots dilutes one
+    robot's error by ``sqrt(entries)``, so the same ``rtol`` would control a 10,000-robot swarm
+    100 times more loosely than the 8-robot example.
+    """
+    worst = None
+    for e, a, b in zip(jax.tree.leaves(error), jax.tree.leaves(y), jax.tree.leaves(y_new)):
+        scale = control.atol + control.rtol * jnp.maximum(jnp.abs(a), jnp.abs(b))
+        leaf = jnp.max(jnp.abs(e) / scale, axis=tuple(range(e.ndim - num_batch)))
+        worst = leaf if worst is None else jnp.maximum(worst, leaf)
+    return jnp.where(jnp.isfinite(worst), worst, jnp.inf)
+
+
+def next_step_size(control: StepControl, order: int, h, ratio, prev_ratio, accepted):
+    """The PI controller: ``(h_next, prev_ratio_next)``."""
+    k_p = 0.2 / order
+    k_i = 1.0 / order - 0.75 * k_p
+    tiny = jnp.finfo(h.dtype).tiny
+    safe_ratio = jnp.maximum(ratio, tiny)
+    grow = control.safety * safe_ratio ** (-k_i) * prev_ratio**k_p
+    shrink = control.safety * safe_ratio ** (-1.0 / order)
+    factor = jnp.where(
+        accepted,
+        jnp.clip(grow, control.factor_min, control.factor_max),
+        jnp.clip(shrink, control.factor_min, 1.0),
+    )
+    factor = jnp.where(jnp.isfinite(factor), factor, control.factor_min)
+    h_next = jnp.minimum(h * factor, control.dt_max)
+    prev_next = jnp.where(accepted, jnp.maximum(ratio, 1e-4), prev_ratio)
+    return h_next, prev_next
