@@ -39,6 +39,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 
 from . import collision, regions
 from . import neighbors as nbr
@@ -55,6 +56,7 @@ STATUS_NAMES = {
 }
 """Status codes of the carried monitors and their names (``metrics.json``, ``results.csv``)."""
 
+_CONTROL_NAME = "step_control"  # the error ratios, saved (not recomputed) by checkpointed scans
 _LOCATE_ITERATIONS = 30  # bisection halvings of the barrier's step: 1e-9 of the step
 
 
@@ -312,8 +314,8 @@ def make_attempt(
 
     Args:
       cfg: static configuration (``cfg.integrator`` picks the solver).
-      accumulate: ``rates(t, state, aux, params) -> pytree`` integrated with the left-point
-        rule over accepted steps into ``carry.loss`` (the tuner's loss).
+      accumulate: ``rates(t, state, aux, params) -> pytree`` integrated over the run into
+        ``carry.loss`` (the tuner's loss) by the solver's own stages, on accepted steps.
       locate_events: locate a barrier crossing inside its step (a few extra pair scans on
         the rare step that crosses; the tuner, which only needs the stop, turns it off).
       step_wrapper: wraps the solver's step function (the tuner's non-finite-safe backward).
@@ -325,20 +327,34 @@ def make_attempt(
     tableau = SOLVERS[cfg.integrator]
     control = cfg.control
     last_save = num_blocks(cfg)
+    # The loss rides along as extra state components, integrated by the same stages (so the
+    # pair's order, not a left-point rule, sets its quadrature error), and left out of the
+    # error test (so accumulating a loss never changes the steps).
+    if accumulate is None:
+        field, split, join = vector_field, (lambda y: (y, None)), (lambda state, loss: state)
+    else:
+
+        def field(t, y, args):
+            rate, aux = vector_field(t, y[0], args)
+            return (rate, accumulate(t, y[0], aux, args[0])), aux
+
+        split, join = (lambda y: y), (lambda state, loss: (state, loss))
+
     if tableau is None:
-        solver = rk4(vector_field, cfg.dt)
+        solver = rk4(field, cfg.dt)
 
         def raw_step(t, y, h, args, first_stage):
             y_new, aux = solver(t, y, args)
             return y_new, None, None, aux
 
     else:
-        solver = embedded_step(tableau, vector_field)
+        solver = embedded_step(tableau, field)
 
         def raw_step(t, y, h, args, first_stage):
-            k1, aux = first_stage
+            rate, aux = first_stage
+            k1 = rate if accumulate is None else (rate, accumulate(t, y[0], aux, args[0]))
             y_new, error, k_last, aux_last = solver(t, y, h, args, k1)
-            return y_new, error, (k_last, aux_last), aux
+            return y_new, split(error)[0], (split(k_last)[0], aux_last), aux
 
     step = step_wrapper(raw_step) if step_wrapper is not None else raw_step
 
@@ -365,11 +381,17 @@ def make_attempt(
                 neighbors, state.x, state.v, cfg.dt, interaction_cutoff(params), cfg.capacity
             )
 
-        new, error, next_stage, aux = step(t, state, h, (params, neighbors), carry.first_stage)
+        new, error, next_stage, aux = step(
+            t, join(state, carry.loss), h, (params, neighbors), carry.first_stage
+        )
+        new, new_loss = split(new)
         if tableau is None:
             passed = jnp.ones_like(active)
         else:
-            ratio = error_ratio(error, state, new, control, num_batch)
+            # Named, so that a checkpointed backward pass reuses it instead of recomputing it:
+            # a recompute compiled differently can differ in the last bit and flip an
+            # accept/reject decision (measured: 2 % off the forward-mode gradient).
+            ratio = checkpoint_name(error_ratio(error, state, new, control, num_batch), _CONTROL_NAME)
             passed = ratio <= 1.0
 
         d2, close = closest(cfg, params, new.x, neighbors)
@@ -396,7 +418,13 @@ def make_attempt(
             stall = jnp.zeros_like(active)
             out_of_steps = jnp.zeros_like(active)
         else:
-            h_ctrl, prev_ratio = next_step_size(control, tableau.order, h, ratio, clock.prev_ratio, accept)
+            # No gradient through the controller (diffrax makes the same choice): a gradient
+            # is the solution's for the steps taken. Through the error ratios it is useless:
+            # the controller's feedback amplifies it (1e10 times the finite difference,
+            # measured, through the ratio of a rejected, blown-up step).
+            h_ctrl, prev_ratio = next_step_size(
+                control, tableau.order, h, jax.lax.stop_gradient(ratio), clock.prev_ratio, accept
+            )
             # A step clamped to land on a save time says nothing about the step after it.
             h_next = jnp.where(accept & lands, jnp.maximum(h_ctrl, clock.h), h_ctrl)
             h_next = jnp.where(active, h_next, clock.h)
@@ -446,10 +474,7 @@ def make_attempt(
         first_stage = carry.first_stage
         if tableau is not None:
             first_stage = jax.tree.map(keep, next_stage, first_stage)
-        loss = carry.loss
-        if accumulate is not None:
-            rates = accumulate(t, state, aux, params)
-            loss = jax.tree.map(lambda acc, rate: acc + jnp.where(accept, h * rate, 0.0), loss, rates)
+        loss = carry.loss if accumulate is None else jax.tree.map(keep, new_loss, carry.loss)
         return Carry(new_state, monitors, clock, first_stage, loss, neighbors)
 
     return attempt
@@ -619,7 +644,7 @@ def solve(
         return jax.lax.scan(body, carry, None, length=total)[0]
     chunks, rest = divmod(total, checkpoint_every)
 
-    @jax.checkpoint
+    @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(_CONTROL_NAME))
     def chunk(c, _):
         return jax.lax.scan(body, c, None, length=checkpoint_every)[0], None
 

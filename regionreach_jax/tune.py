@@ -190,6 +190,7 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
     adaptive pairs at most ``options.max_steps``. ``checkpoint_every``: attempts per
     ``jax.checkpoint``-ed chunk (``None``: a plain scan that stores every attempt).
     ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``).
+    ``loss.rollout(params)`` returns the rollout's final :class:`~regionreach_jax.integrate.Carry`.
     """
     if cfg.uses_neighbor_list:
         raise ValueError(
@@ -211,9 +212,9 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
             ),
         }
 
-    def loss(params):
+    def rollout(params) -> integrate.Carry:
         zero = jnp.zeros((), params.gamma.dtype)
-        carry = integrate.solve(
+        return integrate.solve(
             cfg,
             params,
             accumulate=rates,
@@ -221,6 +222,9 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
             checkpoint_every=checkpoint_every,
             step_wrapper=_nonfinite_safe if safe_backward else None,
         )
+
+    def loss(params):
+        carry = rollout(params)
         completed = (carry.monitors.status == integrate.RUNNING) & integrate.finished(cfg, carry)
         weights = {name: getattr(settings, name) for name in TERMS}
         terms = {name: weights[name] * carry.loss[name] for name in TERMS}
@@ -231,6 +235,7 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
         value = jnp.where(completed, squashed, stopped)
         return value, terms | {"L": total, "completed": completed, "t_stop": t_stop}
 
+    loss.rollout = rollout  # the final carry (for checks against simulate)
     return loss
 
 

@@ -245,3 +245,60 @@ def test_robust_loss_is_the_mean_over_seeded_perturbations(tmp_path):
     assert float(mean) == pytest.approx(np.mean(singles), rel=1e-12)
     result = tune_lib.tune(spec, tmp_path, finish=False)
     assert result.holdout["seeds"] == [2] and np.isfinite(result.holdout["loss_tuned"])
+
+
+@pytest.mark.parametrize(
+    "integrator", [{}, {"options.integrator": "tsit5", "options.rtol": 1e-8}], ids=["rk4", "tsit5"]
+)
+def test_the_tuners_rollout_ends_where_simulate_does(integrator):
+    """One time-stepping core: the tuner's bounded, checkpointed scan of attempts and
+    simulate's segmented rollout take the same steps to the same final state."""
+    import regionreach_jax as rr
+    from regionreach_jax.controller import STATE_FIELDS
+
+    scenario = rr.preset("paper-stabilized").replace(t_final=0.3, **integrator)
+    cfg, params = scenario.config(), scenario.params()
+    carry = jax.jit(tune_lib.make_loss(cfg, tune_lib.LossSettings(), checkpoint_every=50).rollout)(params)
+    result = rr.simulate(scenario)
+    assert result.metrics["completed"] and result.metrics["steps"] == int(carry.monitors.steps_done)
+    assert float(carry.clock.t) == result.metrics["final_time"] == pytest.approx(0.3)
+    for name in STATE_FIELDS:
+        np.testing.assert_allclose(
+            getattr(carry.state, name), result.trajectory[name][-1], rtol=1e-12, atol=1e-13
+        )
+
+
+@pytest.mark.slow  # two gradient compiles through 3000 attempts (~90 s on 2 cores)
+def test_adaptive_gradients_match_forward_mode_and_central_differences():
+    """Reverse mode through the adaptive pair: a bounded, checkpointed scan of
+    options.max_steps attempts. Like diffrax, no gradient flows through the step-size
+    controller, so the gradient is the solution's for the steps taken: it equals forward
+    mode through the same map to round-off, and central differences of the whole adaptive
+    map (whose steps move with the gains) to the tolerance's effect, measured 8e-5 relative
+    at rtol 1e-10 (finite differences at 1e-3 and 1e-4 agree to 1e-5: the map is smooth)."""
+    tight = {
+        "options.integrator": "tsit5",
+        "options.rtol": 1e-10,
+        "options.atol": 1e-10,
+        "options.max_steps": 3000,
+    }
+    spec = _spec(
+        ["gains.gamma", "modifications.estimator_kappa"], overrides=dict(CLOSE, **tight), checkpoint_every=100
+    )
+    u0 = _start(spec)
+    (value, terms), grads = tune_lib.objective(spec, gradient=True)(u0)
+    assert bool(terms["completed"])
+    plain = tune_lib.objective(spec, jit=False, safe_backward=False)
+    ones = {k: jnp.ones_like(v) for k, v in u0.items()}
+    forward = tune_lib.objective(spec)
+    h = 1e-4
+    for key in u0:
+        direction = {k: (ones[k] if k == key else 0.0 * ones[k]) for k in u0}
+        _, tangent = jax.jit(lambda u, d: jax.jvp(lambda u: plain(u)[0], (u,), (d,)))(u0, direction)
+        assert float(grads[key]) == pytest.approx(float(tangent), rel=1e-5), key
+        fd = float(forward(dict(u0, **{key: u0[key] + h}))[0]) - float(
+            forward(dict(u0, **{key: u0[key] - h}))[0]
+        )
+        fd /= 2 * h
+        assert abs(fd) > 1e-3, key
+        assert float(grads[key]) == pytest.approx(fd, rel=5e-4), key

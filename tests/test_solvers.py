@@ -1,0 +1,250 @@
+"""Adaptive integration: the pairs' order, the PI controller against an independent adaptive
+reference, saves on the save grid, per-member steps in ensembles, the stopping statuses,
+barrier location inside a step, the stiffness hint, and bad solver options."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import regionreach_jax as rr
+from regionreach_jax import controller, integrate, solvers
+from regionreach_jax import sweep as sw
+
+ADAPTIVE = {"options.integrator": "tsit5", "options.rtol": 1e-8}
+
+
+def _pendulum(t, y, args):
+    """A forced pendulum: nonlinear, so no error constant vanishes by symmetry."""
+    return {"q": y["p"], "p": -jnp.sin(y["q"]) + 0.1 * jnp.cos(t)}, None
+
+
+@pytest.mark.parametrize("tableau", [solvers.TSIT5, solvers.DOPRI5], ids=lambda t: t.name)
+def test_pairs_are_fifth_order_with_a_fifth_order_local_error_estimate(tableau):
+    """Fixed steps h: global error ~ h^5 against scipy's DOP853 at 1e-14; the estimate of one
+    step's error ~ h^5 (Tsitouras' small error constants approach the asymptote from above)."""
+    from scipy.integrate import solve_ivp
+
+    exact = solve_ivp(
+        lambda t, y: [y[1], -np.sin(y[0]) + 0.1 * np.cos(t)],
+        (0, 2),
+        [1.0, 0.0],
+        "DOP853",
+        rtol=1e-13,
+        atol=1e-14,
+    ).y[:, -1]
+    step = solvers.embedded_step(tableau, _pendulum)
+    y0 = {"q": jnp.array(1.0), "p": jnp.array(0.0)}
+    sizes = (0.2, 0.1, 0.05, 0.025)
+
+    def run(h):
+        def body(k, y):
+            k1, _ = _pendulum(k * h, y, None)
+            return step(k * h, y, jnp.asarray(h), None, k1)[0]
+
+        y = jax.lax.fori_loop(0, int(round(2.0 / h)), body, y0)
+        return np.hypot(float(y["q"]) - exact[0], float(y["p"]) - exact[1])
+
+    def estimate(h):
+        k1, _ = _pendulum(0.0, y0, None)
+        error = step(0.0, y0, jnp.asarray(h), None, k1)[1]
+        return np.hypot(float(error["q"]), float(error["p"]))
+
+    errors = np.array([run(h) for h in sizes])
+    orders = np.log2(errors[:-1] / errors[1:])
+    assert np.all((orders > 4.8) & (orders < 5.8)) and abs(orders[-1] - 5.0) < 0.25, orders
+    estimates = np.array([estimate(h) for h in sizes])
+    np.testing.assert_allclose(np.log2(estimates[:-1] / estimates[1:]), 5.0, atol=0.1)
+
+
+def test_pi_controller_rejects_and_shrinks_grows_on_small_errors():
+    control = solvers.StepControl()
+    h = jnp.asarray(0.01)
+    shrunk, prev = solvers.next_step_size(
+        control, 5, h, jnp.asarray(4.0), jnp.asarray(1e-4), jnp.asarray(False)
+    )
+    assert 0.2 * 0.01 <= float(shrunk) < 0.01 and float(prev) == 1e-4  # memory kept on reject
+    grown, prev = solvers.next_step_size(
+        control, 5, h, jnp.asarray(1e-6), jnp.asarray(0.5), jnp.asarray(True)
+    )
+    assert 0.01 < float(grown) <= 0.1 and float(prev) == 1e-4
+    nan_step, _ = solvers.next_step_size(
+        control, 5, h, jnp.asarray(jnp.inf), jnp.asarray(0.5), jnp.asarray(False)
+    )
+    assert float(nan_step) == pytest.approx(0.2 * 0.01)
+
+
+def test_error_ratio_is_the_max_norm_per_member():
+    control = solvers.StepControl(rtol=1e-3, atol=1e-6)
+    y = {"a": jnp.ones((4, 2)), "b": jnp.zeros((4, 2))}
+    err = {"a": jnp.zeros((4, 2)).at[1, 0].set(2e-3), "b": jnp.zeros((4, 2)).at[3, 1].set(1e-6)}
+    ratio = solvers.error_ratio(err, y, y, control, num_batch=1)  # the last axis is the member's
+    np.testing.assert_allclose(ratio, [2e-3 / (1e-6 + 1e-3), 1e-6 / 1e-6])
+    bad = {"a": err["a"].at[0, 1].set(jnp.nan), "b": err["b"]}
+    assert float(solvers.error_ratio(bad, y, y, control, num_batch=1)[1]) == np.inf
+
+
+def test_adaptive_run_matches_an_independent_adaptive_reference(paper):
+    """tsit5 at rtol = atol = 1e-12 vs scipy's DOP853 at 1e-13 on the NumPy model (shared
+    nothing). The global error is about 1000 times the local tolerance here (measured:
+    1.3e-9 relative in v at 1e-12, 1.3e-7 at 1e-10: it shrinks in proportion)."""
+    from numpy_reference import NumpyClosedLoop
+    from scipy.integrate import solve_ivp
+
+    tight = {"options.integrator": "tsit5", "options.rtol": 1e-12, "options.atol": 1e-12}
+    scenario = paper.replace(t_final=0.5, save_every=100, **tight)
+    result = rr.simulate(scenario)
+    model = NumpyClosedLoop(scenario.data)
+    y0 = model.initial_state(scenario.data)
+    names = list(y0)
+    shapes = [y0[k].shape for k in names]
+    sizes = np.cumsum([0] + [y0[k].size for k in names])
+
+    def unflat(flat):
+        return {k: flat[a:b].reshape(s) for k, a, b, s in zip(names, sizes[:-1], sizes[1:], shapes)}
+
+    def rate(t, flat):
+        r = model.rate(t, unflat(flat))
+        return np.concatenate([r[k].ravel() for k in names])
+
+    flat0 = np.concatenate([y0[k].ravel() for k in names])
+    ref = solve_ivp(rate, (0.0, 0.5), flat0, method="DOP853", rtol=1e-13, atol=1e-13, t_eval=[0.1, 0.5])
+    assert result.metrics["completed"] and result.metrics["rejected_steps"] >= 0
+    for row, t in ((1, 0.1), (5, 0.5)):
+        assert result.trajectory["t"][row] == t
+        expected = unflat(ref.y[:, [0.1, 0.5].index(t)])
+        for name in controller.STATE_FIELDS:
+            np.testing.assert_allclose(result.trajectory[name][row], expected[name], rtol=1e-8, atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def paper_adaptive(paper):
+    """The literal model under tsit5 (rtol 1e-8) for 2 s: it stalls in its finite-time escape."""
+    return rr.simulate(paper.replace(t_final=2.0, **ADAPTIVE))
+
+
+def test_literal_model_stalls_near_its_finite_time_escape(paper_adaptive):
+    m = paper_adaptive.metrics
+    assert m["status"] == "stalled" and m["stalled"] and not m["completed"] and not m["diverged"]
+    assert 1.10 <= m["event_time"] <= 1.25  # DOP853 at rtol 1e-10 stalls at 1.166 s
+    assert m["event_step_size"] < 1e-10 and m["event_robots"]
+    assert m["final_time"] == pytest.approx(m["event_time"])
+    assert "stalled at t = 1.1" in paper_adaptive.event
+    for name in controller.STATE_FIELDS:  # frozen at the last accepted state: all finite
+        assert np.all(np.isfinite(paper_adaptive.trajectory[name]))
+
+
+def test_adaptive_saves_land_on_the_save_grid(paper_adaptive):
+    t = paper_adaptive.trajectory["t"]
+    grid = np.arange(len(t)) * 10 * 1e-3  # save_every * dt, the same floats the core forms
+    np.testing.assert_array_equal(t[: len(t) - 1], grid[: len(t) - 1])
+    assert t[-1] == pytest.approx(paper_adaptive.metrics["final_time"])  # the frozen last state
+    assert paper_adaptive.metrics["steps"] > len(t)  # the steps are the controller's, not the grid's
+
+
+def test_max_steps_stops_and_says_where(paper_short):
+    result = rr.simulate(paper_short.replace(**ADAPTIVE, **{"options.max_steps": 7}))
+    m = result.metrics
+    assert m["status"] == "max_steps" and not m["completed"]
+    assert m["steps"] + m["rejected_steps"] == 7 and 0 < m["final_time"] < 0.1
+    assert m["event_time"] == pytest.approx(m["final_time"])
+    assert "max_steps = 7" in result.event and f"t = {m['final_time']:.4f} s" in result.event
+
+
+def test_ensemble_member_equals_its_single_run():
+    """Per-member steps: each member of a member-minor ensemble takes the steps of its own
+    single run, whatever its block-mates do (member 1 is stiff: large K and Gamma).
+
+    Equal to round-off, not bitwise: XLA vectorises the member axis, and lane placement can
+    change the last bit; an accept/reject decision at an error ratio within round-off of 1
+    can then flip (measured: 631 vs 640 steps for member 2 on one device, final metrics
+    5e-11 apart at rtol 1e-8). So step counts agree to 2 %, results to the tolerance.
+    (On the literal model near its escape such differences grow until the escape time
+    moves, as they do between float32 and float64: not compared here.)
+    """
+    base = rr.preset("paper-stabilized").replace(t_final=1.0, **ADAPTIVE)
+    members = [
+        base,
+        base.replace(**{"gains.K": [42.3, 52.7], "gains.Gamma": [24.0, 0.17, 4.1, 1.8]}),
+        base.replace(**{"gains.K": [3.0, 3.0], "modifications.estimator_kappa": 20.0}),
+    ]
+    params = sw.stack_members([m.params() for m in members])
+    rows = sw.metric_rows(sw.run_members(base.config(), params, block_size=2), None)  # padded to 2 x 2
+    for member, row in zip(members, rows):
+        single = rr.simulate(member).metrics
+        assert row["status"] == single["status"] == "completed"
+        assert row["steps"] == pytest.approx(single["steps"], rel=0.02)
+        for key in ("min_distance", "final_max_velocity_error", "final_max_violation", "max_abs_tau"):
+            assert row[key] == pytest.approx(single[key], rel=1e-8, abs=1e-12), key
+    assert rows[1]["steps"] < 0.95 * min(rows[0]["steps"], rows[2]["steps"])  # each took its own steps
+
+
+def test_barrier_time_is_located_inside_the_step():
+    """Two force-free robots (beyond R until the step) closing at 2 v: the crossing of d = r
+    on the step's Hermite interpolant is exact for straight lines."""
+    scenario = rr.Scenario.from_dict(
+        {
+            "t_final": 0.01,
+            "robots": {
+                "model": "double_integrator",
+                "theta": [1.0],
+                "theta_hat0": [1.0],
+                "x0": [[-0.3, 0.0], [0.3, 0.0]],
+                "v0": [[100.0, 0.0], [-100.0, 0.0]],
+            },
+            "graph": {"kind": "path", "pinned": [0, 1]},
+            "gains": {"Gamma": [1.0]},
+            "region": {"reference": {"kind": "static"}},
+        }
+    )
+    cfg, params = scenario.config(), scenario.params()
+    old = controller.initial_state(params)
+    h = jnp.asarray(0.004)
+    new = controller.State(**{**old.__dict__, "x": old.x + h * old.v})
+    fraction = integrate._locate_crossing(cfg, params, None, old, new, h, jnp.asarray(True))
+    assert float(fraction * h) == pytest.approx((0.6 - 0.1) / 200, rel=1e-8)
+
+
+def test_stiffness_hint_estimates_the_jacobians_spectral_radius(paper_short):
+    cfg, params = paper_short.config(), paper_short.params()
+    carry = integrate.init_carry(cfg, params)
+    hint = float(integrate.stiffness_hint(cfg, params, carry, iterations=60))
+    flat, unravel = jax.flatten_util.ravel_pytree(carry.state)
+    field = controller.closed_loop(cfg)
+    jac = jax.jacfwd(lambda f: jax.flatten_util.ravel_pytree(field(0.0, unravel(f), params)[0])[0])(flat)
+    radius = np.max(np.abs(np.linalg.eigvals(np.asarray(jac))))
+    assert hint == pytest.approx(cfg.dt * radius, rel=0.2)
+
+
+@pytest.mark.parametrize(
+    "overrides, match",
+    [
+        ({"options.integrator": "rk5"}, "options.integrator"),
+        ({"options.rtol": 0.0}, "options.rtol"),
+        ({"options.atol": -1e-9}, "options.atol"),
+        ({"options.dt_min": 0.1, "options.dt_max": 0.01}, "options.dt_min"),
+        ({"options.max_steps": 0}, "options.max_steps"),
+        ({"options.integrator": "tsit5", "options.interactions": "neighbor-list"}, "options.integrator"),
+    ],
+)
+def test_bad_solver_options_name_the_key(paper, overrides, match):
+    with pytest.raises(ValueError, match=match):
+        paper.replace(**overrides)
+
+
+def test_recheck_on_an_adaptive_base_is_refused():
+    with pytest.raises(ValueError, match="recheck"):
+        sw.parse_sweep(
+            {
+                "base": "paper",
+                "overrides": {"options.integrator": "tsit5"},
+                "recheck": True,
+                "axes": {"gains.eta": {"values": [1.0, 2.0]}},
+            }
+        )
+    with pytest.raises(ValueError, match="recheck.rtl"):
+        sw.parse_sweep({"base": "paper", "recheck": {"rtl": 1e-6}, "axes": {"gains.eta": {"values": [1.0]}}})
+    with pytest.raises(ValueError, match="recheck.integrator"):
+        sw.parse_sweep(
+            {"base": "paper", "recheck": {"integrator": "rk4"}, "axes": {"gains.eta": {"values": [1.0]}}}
+        )
