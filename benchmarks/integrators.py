@@ -96,7 +96,7 @@ def run_single(repeats: int) -> tuple[list[dict], str]:
     return rows, REFERENCE
 
 
-def run_sweep(members: int) -> list[dict]:
+def run_sweep(members: int, only_modes=None) -> list[dict]:
     data, text, folder = sweep.read_toml(ROOT / "sweeps" / "stabilized_random.toml")
     data = {k: v for k, v in data.items() if k != "recheck"}
     spec = sweep.parse_sweep(data, source=text, base_dir=folder)
@@ -108,14 +108,16 @@ def run_sweep(members: int) -> list[dict]:
         ic=spec.ic,
     )
     adaptive = {f"options.{k}": v for k, v in sweep.RECHECK_DEFAULTS.items()}
-    modes = {
-        "rk4 dt=1e-3": spec,
-        "rk4 dt=6.25e-5": _with_base(spec, spec.base.replace(dt=6.25e-5, save_every=160)),
-        "adaptive (tsit5 rtol 1e-8)": _with_base(spec, spec.base.replace(**adaptive)),
-        "rk4 + recheck": sweep.with_recheck(spec),
+    modes = {  # short name -> (label, spec)
+        "rk4": ("rk4 dt=1e-3", spec),
+        "rk4-fine": ("rk4 dt=6.25e-5", _with_base(spec, spec.base.replace(dt=6.25e-5, save_every=160))),
+        "adaptive": ("adaptive (tsit5 rtol 1e-8)", _with_base(spec, spec.base.replace(**adaptive))),
+        "recheck": ("rk4 + recheck", sweep.with_recheck(spec)),
     }
     rows = []
-    for mode, s in modes.items():
+    for short, (mode, s) in modes.items():
+        if only_modes and short not in only_modes:
+            continue
         t0 = time.perf_counter()
         table = sweep.sweep(s, progress=False)
         wall = time.perf_counter() - t0
@@ -138,6 +140,12 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=["single", "sweep"])
     parser.add_argument("--members", type=int, default=2048)
+    parser.add_argument(
+        "--modes",
+        nargs="+",
+        choices=["rk4", "rk4-fine", "adaptive", "recheck"],
+        help="sweep modes to run (default: all)",
+    )
     parser.add_argument("--repeats", type=int, default=5, help="timed runs of each single case (median)")
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args(argv)
@@ -159,7 +167,7 @@ def main(argv=None) -> dict:
             )
     if args.only in (None, "sweep"):
         print(f"(b) sweeps/stabilized_random.toml, first {args.members} members, 10 s:")
-        out["sweep"] = run_sweep(args.members)
+        out["sweep"] = run_sweep(args.members, args.modes)
         base = out["sweep"][0]["wall_s"]
         header = ("mode", "wall s", "x rk4", "completed", "diverged", "barrier", "stalled", "max_steps")
         widths = (28, 8, 6, 9, 8, 7, 7, 9)

@@ -136,7 +136,14 @@ def cmd_tune(args) -> int:
     return 0
 
 
-BENCHMARKS = ("scaling", "sweep_throughput", "gradient_cost", "single_run", "integrators", "diffrax_comparison")
+BENCHMARKS = (
+    "scaling",
+    "sweep_throughput",
+    "gradient_cost",
+    "single_run",
+    "integrators",
+    "diffrax_comparison",
+)
 
 
 def cmd_bench(args, extra) -> int:

@@ -19,9 +19,10 @@ import jax
 import numpy as np
 
 from . import plotting
+from .integrate import STATUS_NAMES
 from .scenario import Scenario, preset
 from .simulation import Result, control_inputs, fig1_claims, reference_along, simulate, theorem_condition
-from .sweep import parse_sweep, sweep
+from .sweep import parse_sweep, recheck_summary, sweep
 
 LAST_WINDOW = 5.0  # seconds over which the "last-5-s" velocity error is taken
 
@@ -169,10 +170,23 @@ def escape_analysis(result: Result, factor: float = 1e3) -> dict:
 _REUSED: list[str] = []  # sweeps whose chunks were already on disk in this run
 
 
+RECHECK = {"max_steps": 100_000}
+"""The report's sweeps recheck every RK4 stop adaptively (tsit5, rtol 1e-8, dt_min 1e-10);
+a literal member that turns very stiff before it escapes would crawl through millions of
+tiny steps, so the budget stops it (status ``max_steps``: not completed either way)."""
+
+
 def _sweep_rows(data: dict, out: pathlib.Path, progress: bool) -> list[dict]:
     if (out / "chunks").exists() and any((out / "chunks").iterdir()):
         _REUSED.append(out.name)
-    return sweep(parse_sweep(data, source=str(out)), out, progress=progress)
+    return sweep(parse_sweep(data | {"recheck": RECHECK}, source=str(out)), out, progress=progress)
+
+
+def recheck_counts(rows: list[dict]) -> dict:
+    """RK4's verdicts against the recheck's, for the report."""
+    final = {name: sum(r["status"] == name for r in rows) for name in STATUS_NAMES.values()}
+    rk4 = {name: sum(r["rk4_status"] == name for r in rows) for name in STATUS_NAMES.values()}
+    return {"rk4": rk4, "final": final} | recheck_summary(rows)
 
 
 def _claims_of_row(row: dict, r: float, R: float) -> bool:
@@ -285,6 +299,7 @@ def reproduction(
             "median_survival": float(np.median(stop)),
             "longest_survival": float(stop[best]),
             "longest_member": rows[best],
+            "recheck": recheck_counts(rows),
         }
 
     report["survival_eta_gamma"] = survival_summary(eta_gamma)
@@ -333,6 +348,7 @@ def reproduction(
         "worst_min_distance": min(float(row["min_distance"]) for row in robust),
         "x_scale": settings.x_scale,
         "v_scale": settings.v_scale,
+        "recheck": recheck_counts(robust),
     }
 
     log("6/7 can retuning alone rescue the literal model? (random gain search)")
@@ -459,6 +475,56 @@ def _tuning_paragraph(lt: dict, t_final: float) -> str:
     )
 
 
+def _recheck_paragraph(report: dict) -> str:
+    studies = {
+        "η × γ map": report["survival_eta_gamma"]["recheck"],
+        "α0 scan": report["survival_alpha0"]["recheck"],
+        "random gain search": report["literal_search"]["recheck"],
+        "robustness (paper-stabilized)": report["robustness"]["recheck"],
+    }
+    lines = [
+        "### Are these verdicts the controller's or RK4's?",
+        "",
+        "Every member that stopped under RK4 (dt = 1e-3) in the sweeps of this report was rerun "
+        "with the adaptive integrator (tsit5, rtol 1e-8, atol 1e-10, dt_min 1e-10, at most "
+        f'{RECHECK["max_steps"]:,} step attempts; README "Integrators"). RK4\'s verdicts against '
+        "the recheck's:",
+        "",
+        "| study | members | RK4 stops | still stopped after the recheck | now completed |",
+        "|---|---|---|---|---|",
+    ]
+    for name, r in studies.items():
+        stops = r["rk4"]["diverged"] + r["rk4"]["barrier_crossed"]
+        completed = r["transitions"].get("diverged -> completed", 0) + r["transitions"].get(
+            "barrier_crossed -> completed", 0
+        )
+        kinds = ", ".join(
+            f"{n} {k.split(' -> ')[1]}"
+            for k, n in sorted(r["transitions"].items())
+            if not k.endswith("completed")
+        )
+        lines.append(
+            f"| {name} | {sum(r['rk4'].values())} | {stops} | {stops - completed} "
+            f"({kinds or 'none'}) | {completed} |"
+        )
+    literal_completed = sum(
+        studies[k]["transitions"].get("diverged -> completed", 0)
+        for k in ("η × γ map", "α0 scan", "random gain search")
+    )
+    lines += [
+        "",
+        (
+            "The literal model's escapes hold: no RK4 divergence of the literal model becomes a "
+            "completed run under error control (stalled = the adaptive step fell below dt_min, a "
+            "finite-time escape; max_steps = so stiff before escaping that the budget ran out)."
+            if literal_completed == 0
+            else f"{literal_completed} literal-model members that RK4 called diverged complete under "
+            "error control: those verdicts were RK4's, not the model's."
+        ),
+    ]
+    return "\n".join(lines)
+
+
 def render_markdown(report: dict) -> str:
     """The markdown of ``docs/REPRODUCTION.md`` from the report's numbers."""
     lit, esc, th = report["literal"], report["literal"]["escape"], report["theorem"]
@@ -474,7 +540,7 @@ def render_markdown(report: dict) -> str:
         "",
         "Generated by `regionreach report reproduction --out docs/` "
         f"in {report['elapsed_s'] / 60:.1f} min{_reused_note(report)} on "
-        f"{report['backend'].upper()} (float64, RK4, "
+        f"{report['backend'].upper()} (float64, RK4 with an adaptive recheck of every stop, "
         f"dt = {dtc['dt']:g} s, t_final = {s['t_final']:g} s). Every number below comes from "
         "`docs/reproduction.json`, written by the same run.",
         "",
@@ -555,6 +621,8 @@ def render_markdown(report: dict) -> str:
         ),
         "",
         _tuning_paragraph(report["literal_tuning"], s["t_final"]),
+        "",
+        _recheck_paragraph(report),
         "",
         "## Modifications",
         "",

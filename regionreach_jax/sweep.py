@@ -406,6 +406,7 @@ def run_members(
     segments: int = 10,
     block_size: int = MEMBER_BLOCK,
     stiffness: bool = False,
+    active: int | None = None,
 ) -> dict:
     """Run a member-minor ensemble to the end (or until every member stopped).
 
@@ -418,6 +419,10 @@ def run_members(
 
     Adaptive integrators run through the same code: every member keeps its own time and step
     size and finishes on its own (a member block's wall time is its slowest member's).
+
+    ``active``: only the first ``active`` members matter (the caller padded the rest); padding
+    members, the caller's and the device split's, start frozen, so a block of padding costs
+    nothing.
 
     Returns:
       metrics with a trailing member axis (one entry per member given); with ``stiffness``
@@ -435,6 +440,10 @@ def run_members(
         lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
     )
     carry = integrate.start(params, cfg=cfg)
+    padding = jnp.arange(per_device * len(devices)) >= (batch if active is None else active)
+    status = jnp.where(padding, integrate.MAX_STEPS, carry.monitors.status).astype(jnp.int32)
+    status = jax.device_put(status, carry.monitors.status.sharding)
+    carry = dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
@@ -601,6 +610,8 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
             rechecked=False,
         )
     stops = [k for k, row in enumerate(rows) if row[STATUS_COLUMN] in RK4_STOPS]
+    # Similar stiffness, similar step counts: a member block costs what its slowest member does.
+    stops.sort(key=lambda k: rows[k]["stiffness_hint"])
     if stops:
         recheck_cfg = spec.recheck_scenario().config()
         batch = _recheck_batch(chunk)
@@ -608,7 +619,7 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
             group = stops[begin : begin + batch]
             members = [indices[k] for k in group]
             members += [members[-1]] * (batch - len(members))
-            rerun = run_members(recheck_cfg, member_params(spec, members, dtype))
+            rerun = run_members(recheck_cfg, member_params(spec, members, dtype), active=len(group))
             for k, m in zip(group, metric_rows(rerun, None)):
                 rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
                 rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}

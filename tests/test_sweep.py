@@ -1,5 +1,7 @@
 """Sweeps: expansion, validation, batched members equal single runs, isolation, resumption."""
 
+import csv
+
 import numpy as np
 import pytest
 
@@ -246,3 +248,51 @@ def test_killed_sweep_resumes_without_losing_or_repeating(tmp_path):
     whole = tmp_path / "whole"
     subprocess.run(command(whole), check=True, capture_output=True, timeout=600)
     assert (killed / "results.csv").read_bytes() == (whole / "results.csv").read_bytes()
+
+
+KAPPA = "modifications.estimator_kappa"
+STIFF = {  # RK4 at dt = 1e-3 leaves its stability region within a few steps (dt |λ| ≈ 1e4)
+    "gains.K": [42.3, 52.7],
+    "gains.Gamma": [24.4, 0.17, 4.1, 1.8],
+    "gains.beta0": 6.43,
+    "modifications.estimator_kappa": 1.54,
+}
+
+
+def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys):
+    """A stiff member that RK4 calls diverged is rerun adaptively and completes; its RK4
+    verdict stays in rk4_status, the summary counts the change, and plot-sweep rings it."""
+    from regionreach_jax import cli
+
+    path = tmp_path / "recheck.toml"
+    path.write_text(
+        'base = "paper-stabilized"\nmode = "zip"\nrecheck = true\n[overrides]\nt_final = 0.3\n'
+        '"gains.K" = [3.0, 3.0]\n"gains.Gamma" = [1.0, 1.0, 1.0, 1.0]\n[axes]\n'
+        f'"gains.K" = {{ values = [[3.0, 3.0], {STIFF["gains.K"]}] }}\n'
+        f'"gains.Gamma" = {{ values = [[1.0, 1.0, 1.0, 1.0], {STIFF["gains.Gamma"]}] }}\n'
+        f'"gains.beta0" = {{ values = [1.0, {STIFF["gains.beta0"]}] }}\n'
+        f'"modifications.estimator_kappa" = {{ values = [300.0, {STIFF[KAPPA]}] }}\n'
+    )
+    out = tmp_path / "out"
+    assert cli.main(["sweep", str(path), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    calm, stiff = rows
+    assert calm["rk4_status"] == calm["status"] == "completed" and calm["rechecked"] == "False"
+    assert calm["stiffness_hint"] == ""  # only for RK4 stops
+    assert stiff["rk4_status"] == "diverged" and float(stiff["rk4_event_time"]) < 0.05
+    assert stiff["rechecked"] == "True" and stiff["status"] == "completed"
+    assert float(stiff["stiffness_hint"]) > 2.8  # beyond RK4's stability bound
+    assert int(stiff["steps"]) > 300  # the adaptive pair's own steps, shorter than dt
+    assert "recheck: 1 RK4 stops (1 diverged, 0 barrier crossed)" in printed
+    assert "1 verdicts changed; diverged -> completed: 1" in printed
+    assert cli.main(["plot-sweep", str(out), "--x", "gains.beta0", "--y", "gains.beta0"]) == 0
+    # The literal model's escape stays an escape under the recheck.
+    literal = sw.with_recheck(
+        sw.parse_sweep(
+            {"base": "paper", "overrides": {"t_final": 1.3}, "axes": {"gains.eta": {"values": [10.0]}}}
+        )
+    )
+    (row,) = sw.sweep(literal)
+    assert row["rk4_status"] == "diverged" and row["status"] in ("stalled", "diverged")
+    assert 1.1 <= row["event_time"] <= 1.25
