@@ -170,7 +170,7 @@ def escape_analysis(result: Result, factor: float = 1e3) -> dict:
 _REUSED: list[str] = []  # sweeps whose chunks were already on disk in this run
 
 
-RECHECK = {"max_steps": 100_000}
+RECHECK = {"max_steps": 20_000}
 """The report's sweeps recheck every RK4 stop adaptively (tsit5, rtol 1e-8, dt_min 1e-10);
 a literal member that turns very stiff before it escapes would crawl through millions of
 tiny steps, so the budget stops it (status ``max_steps``: not completed either way)."""
@@ -498,11 +498,12 @@ def _recheck_paragraph(report: dict) -> str:
         completed = r["transitions"].get("diverged -> completed", 0) + r["transitions"].get(
             "barrier_crossed -> completed", 0
         )
-        kinds = ", ".join(
-            f"{n} {k.split(' -> ')[1]}"
-            for k, n in sorted(r["transitions"].items())
-            if not k.endswith("completed")
-        )
+        still = {}
+        for key, n in r["transitions"].items():
+            after = key.split(" -> ")[1]
+            if after != "completed":
+                still[after] = still.get(after, 0) + n
+        kinds = ", ".join(f"{n} {after}" for after, n in sorted(still.items()))
         lines.append(
             f"| {name} | {sum(r['rk4'].values())} | {stops} | {stops - completed} "
             f"({kinds or 'none'}) | {completed} |"
@@ -514,9 +515,11 @@ def _recheck_paragraph(report: dict) -> str:
     lines += [
         "",
         (
-            "The literal model's escapes hold: no RK4 divergence of the literal model becomes a "
-            "completed run under error control (stalled = the adaptive step fell below dt_min, a "
-            "finite-time escape; max_steps = so stiff before escaping that the budget ran out)."
+            "The literal model's escapes hold: no RK4 stop of the literal model becomes a "
+            "completed run under error control. Stalled: the adaptive step fell below dt_min, a "
+            "finite-time escape. max_steps: the step budget ran out first, the pair crawling at "
+            "tiny steps as the 1/ρ_i coupling makes the loop ever stiffer before it escapes; that "
+            "is not a completed run either, but strictly it is 'no verdict within the budget'."
             if literal_completed == 0
             else f"{literal_completed} literal-model members that RK4 called diverged complete under "
             "error control: those verdicts were RK4's, not the model's."

@@ -67,3 +67,20 @@ def test_reproduction_report_quick(tmp_path):
     assert numbers["literal"]["escape"]["order"][0] == "1/ρ_i"  # the 1/rho term runs away first
     assert len(numbers["alone"]) == len(report.ALONE) and len(numbers["minus_one"]) == len(report.MINUS_ONE)
     assert json.loads((tmp_path / "reproduction.json").read_text())["theorem"]["holds"] is False
+
+
+@pytest.mark.slow
+def test_adaptive_paper_stabilized_agrees_with_fine_rk4():
+    """tsit5 at rtol 1e-9 ends within 1e-5 of RK4 at dt = 1e-4 (measured 3.6e-6; RK4 there is
+    the less accurate of the two: 3.7e-6 from tsit5 at rtol 1e-12), both completing the claims."""
+    from regionreach_jax.controller import STATE_FIELDS
+
+    base = rr.preset("paper-stabilized")
+    fine = rr.simulate(base.replace(dt=1e-4, save_every=100))
+    adaptive = rr.simulate(base.replace(**{"options.integrator": "tsit5", "options.rtol": 1e-9}))
+    for result in (fine, adaptive):
+        assert result.metrics["completed"] and all(c.held for c in result.claims())
+    np.testing.assert_allclose(adaptive.trajectory["t"], fine.trajectory["t"], rtol=0, atol=1e-12)  # one grid
+    gap = max(np.max(np.abs(adaptive.trajectory[k][-1] - fine.trajectory[k][-1])) for k in STATE_FIELDS)
+    assert gap < 1e-5, gap
+    assert adaptive.metrics["steps"] < 0.05 * fine.metrics["steps"]

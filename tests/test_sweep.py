@@ -287,6 +287,10 @@ def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys)
     assert "recheck: 1 RK4 stops (1 diverged, 0 barrier crossed)" in printed
     assert "1 verdicts changed; diverged -> completed: 1" in printed
     assert cli.main(["plot-sweep", str(out), "--x", "gains.beta0", "--y", "gains.beta0"]) == 0
+    flag = tmp_path / "flag.toml"  # the same sweep, the recheck asked for on the command line
+    flag.write_text(path.read_text().replace("recheck = true\n", ""))
+    assert cli.main(["sweep", str(flag), "--out", str(tmp_path / "flag"), "--quiet", "--recheck"]) == 0
+    assert list(csv.DictReader((tmp_path / "flag" / "results.csv").open())) == rows
     # The literal model's escape stays an escape under the recheck.
     literal = sw.with_recheck(
         sw.parse_sweep(
