@@ -1,10 +1,11 @@
 """Why regionreach_jax carries its own small Tsit5 instead of calling diffrax: measured.
 
 Both integrate the same closed-loop vector field (``controller.closed_loop``) of
-``paper-stabilized`` with Tsit5 and a PI(D) controller at rtol 1e-6 (atol 1e-9) over
-``--t-final`` seconds:
+``paper-stabilized`` with Tsit5 and a PI(D) controller at rtol 1e-6 (atol 1e-9, the max
+norm on both sides) over ``--t-final`` seconds:
 
-* one run: ``diffrax.diffeqsolve`` (saving only the end) against ``integrate.solve``;
+* one run: ``diffrax.diffeqsolve`` (saving only the end) against ``integrate.run_segment``
+  (the while loop ``simulate`` runs, one save at the end);
 * an ensemble of ``--members`` members (K spread over [5, 15]) with per-member steps:
   ``jax.vmap`` of ``diffeqsolve`` (diffrax's way: a batched while loop, the field vmapped,
   member-major) against ``sweep.run_members`` (member-minor: the field written for a
@@ -48,6 +49,10 @@ def main(argv=None) -> dict:
         raise SystemExit("diffrax is not installed: pip install diffrax") from None
 
     rtol, atol = 1e-6, 1e-9
+
+    def max_norm(tree):  # ours: the max norm (README "Integrators"); diffrax's default is RMS
+        return jnp.max(jnp.stack([jnp.max(jnp.abs(leaf)) for leaf in jax.tree.leaves(tree)]))
+
     scenario = rr.preset("paper-stabilized").replace(
         t_final=args.t_final,
         save_every=int(round(args.t_final / 1e-3)),  # one save: the end (as diffrax saves)
@@ -66,7 +71,7 @@ def main(argv=None) -> dict:
             1e-3,
             controller.initial_state(p),
             args=p,
-            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+            stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol, norm=max_norm),
             max_steps=1_000_000,
         )
         return sol.ys, sol.stats["num_accepted_steps"]
@@ -77,7 +82,13 @@ def main(argv=None) -> dict:
         return dataclasses.replace(p, K=jnp.stack([k, k]))
 
     single_diffrax = jax.jit(diffrax_solve)
-    single_ours = jax.jit(lambda p: integrate.solve(cfg, p, checkpoint_every=None))
+    blocks = integrate.num_blocks(cfg)
+
+    def ours(p):  # the forward path simulate uses (a while loop; solve's bounded scan is for gradients)
+        carry = integrate.run_segment(p, integrate.start(p, cfg=cfg), cfg=cfg, blocks=blocks, save=False)[0]
+        return carry
+
+    single_ours = jax.jit(ours)
     ensemble_diffrax = jax.jit(jax.vmap(lambda k: diffrax_solve(with_gain(params, k))))
     member_params = sweep.stack_members(
         [scenario.replace(**{"gains.K": [float(k)] * 2}).params() for k in gains]
@@ -85,7 +96,7 @@ def main(argv=None) -> dict:
 
     cases = {
         "single: diffrax Tsit5 + PIDController": lambda: jax.block_until_ready(single_diffrax(params)),
-        "single: integrate.solve (tsit5)": lambda: jax.block_until_ready(single_ours(params)),
+        "single: integrate.run_segment (tsit5)": lambda: jax.block_until_ready(single_ours(params)),
         f"ensemble of {args.members}: vmap(diffeqsolve)": lambda: jax.block_until_ready(
             ensemble_diffrax(jnp.asarray(gains))
         ),
@@ -121,7 +132,7 @@ def main(argv=None) -> dict:
         "our_steps": int(ours.monitors.steps_done),
         "final_state_gap": gap,
         "diffrax_version": diffrax.__version__,
-        "note": "diffrax uses an RMS error norm, ours the max norm, so their step counts differ",
+        "note": "both use the max norm over state entries (diffrax's default is RMS)",
     }
     if args.json:
         args.json.write_text(json.dumps(out, indent=2) + "\n")
