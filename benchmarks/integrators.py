@@ -21,6 +21,7 @@ CLI sets it, is fixed before JAX starts).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -100,18 +101,19 @@ def run_sweep(members: int, only_modes=None) -> list[dict]:
     data, text, folder = sweep.read_toml(ROOT / "sweeps" / "stabilized_random.toml")
     data = {k: v for k, v in data.items() if k != "recheck"}
     spec = sweep.parse_sweep(data, source=text, base_dir=folder)
-    spec = sweep.SweepSpec(
-        base=spec.base,
-        axes={k: v[:members] for k, v in spec.axes.items()},
-        num_members=min(members, spec.num_members),
-        source=spec.source,
-        ic=spec.ic,
-    )
+    count = min(members, spec.num_members)
+    spec = dataclasses.replace(spec, axes={k: v[:count] for k, v in spec.axes.items()}, num_members=count)
     adaptive = {f"options.{k}": v for k, v in sweep.RECHECK_DEFAULTS.items()}
     modes = {  # short name -> (label, spec)
         "rk4": ("rk4 dt=1e-3", spec),
-        "rk4-fine": ("rk4 dt=6.25e-5", _with_base(spec, spec.base.replace(dt=6.25e-5, save_every=160))),
-        "adaptive": ("adaptive (tsit5 rtol 1e-8)", _with_base(spec, spec.base.replace(**adaptive))),
+        "rk4-fine": (
+            "rk4 dt=6.25e-5",
+            dataclasses.replace(spec, base=spec.base.replace(dt=6.25e-5, save_every=160)),
+        ),
+        "adaptive": (
+            "adaptive (tsit5 rtol 1e-8)",
+            dataclasses.replace(spec, base=spec.base.replace(**adaptive)),
+        ),
         "recheck": ("rk4 + recheck", sweep.with_recheck(spec)),
     }
     rows = []
@@ -128,12 +130,6 @@ def run_sweep(members: int, only_modes=None) -> list[dict]:
         rows.append(row)
         print(f"  {mode}: {wall:.1f} s, {count}", flush=True)
     return rows
-
-
-def _with_base(spec, base):
-    return sweep.SweepSpec(
-        base=base, axes=spec.axes, num_members=spec.num_members, source=spec.source, ic=spec.ic
-    )
 
 
 def main(argv=None) -> dict:

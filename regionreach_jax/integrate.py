@@ -437,14 +437,23 @@ def make_attempt(
         new_state = jax.tree.map(keep, new, state)
         t_now = jnp.where(accept, t_new, t)
         saved = accept & lands
-        inside = all_inside(cfg, params, new.x, t_new)
-        since = jnp.where(inside, jnp.where(jnp.isnan(mon.inside_since), t_new, mon.inside_since), jnp.nan)
+
+        def inside_since():  # only at a save time (one step in save_every for RK4)
+            inside = all_inside(cfg, params, new.x, t_new)
+            since = jnp.where(jnp.isnan(mon.inside_since), t_new, mon.inside_since)
+            return jnp.where(saved, jnp.where(inside, since, jnp.nan), mon.inside_since)
+
+        inside_since = jax.lax.cond(jnp.any(saved), inside_since, lambda: mon.inside_since)
         stopped = stall | out_of_steps
         status = jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status)
         status = jnp.where(stall, STALLED, jnp.where(out_of_steps, MAX_STEPS, status)).astype(jnp.int32)
         event_robots = jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots)
         if tableau is not None:
-            event_robots = jnp.where(stall, _robot_errors(error, state, control, num_batch), event_robots)
+            event_robots = jax.lax.cond(
+                jnp.any(stall),
+                lambda: jnp.where(stall, _robot_errors(error, state, control, num_batch), event_robots),
+                lambda: event_robots,
+            )
         monitors = Monitors(
             min_dist2=jnp.where(accept | (event & barrier), jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
             min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho, axis=0)), mon.min_rho),
@@ -460,7 +469,7 @@ def make_attempt(
             event_robots=event_robots,
             event_fields=jnp.where(event & diverged, field_bad, mon.event_fields),
             event_values=jnp.where(event, _field_magnitudes(new, num_batch), mon.event_values),
-            inside_since=jnp.where(saved, since, mon.inside_since),
+            inside_since=inside_since,
             steps_done=jnp.where(accept, k + 1, k),
         )
         clock = Clock(

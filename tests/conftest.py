@@ -29,3 +29,24 @@ def paper():
 @pytest.fixture(scope="session")
 def paper_short(paper):
     return paper.replace(t_final=SHORT, save_every=1)
+
+
+def closing_pair(speed: float, t_final: float, save_every: int = 10) -> rr.Scenario:
+    """Two double-integrator robots 0.6 apart driven at each other at ``speed`` each, in a
+    static region (force-free until they come within R = 0.5)."""
+    return rr.Scenario.from_dict(
+        {
+            "t_final": t_final,
+            "save_every": save_every,
+            "robots": {
+                "model": "double_integrator",
+                "theta": [1.0],
+                "theta_hat0": [1.0],
+                "x0": [[-0.3, 0.0], [0.3, 0.0]],
+                "v0": [[speed, 0.0], [-speed, 0.0]],
+            },
+            "graph": {"kind": "path", "pinned": [0, 1]},
+            "gains": {"Gamma": [1.0]},
+            "region": {"reference": {"kind": "static"}},
+        }
+    )

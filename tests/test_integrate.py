@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SHORT
+from conftest import SHORT, closing_pair
 
 import regionreach_jax as rr
 from regionreach_jax import controller, integrate
@@ -225,22 +225,7 @@ def test_barrier_crossing_flag():
 
     (Slower approaches make the barrier force, and with it the state, blow up first: that is
     reported as a divergence, see test_divergence_threshold_flag.)"""
-    scenario = rr.Scenario.from_dict(
-        {
-            "t_final": 0.5,
-            "save_every": 1,
-            "robots": {
-                "model": "double_integrator",
-                "theta": [1.0],
-                "theta_hat0": [1.0],
-                "x0": [[-0.3, 0.0], [0.3, 0.0]],
-                "v0": [[275.0, 0.0], [-275.0, 0.0]],
-            },
-            "graph": {"kind": "path", "pinned": [0, 1]},
-            "gains": {"Gamma": [1.0]},
-            "region": {"reference": {"kind": "static"}},
-        }
-    )
+    scenario = closing_pair(275.0, 0.5, save_every=1)
     m = rr.simulate(scenario).metrics
     assert m["barrier_crossed"] and not m["diverged"] and not m["completed"]
     assert m["event_robots"] == [0, 1]

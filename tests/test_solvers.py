@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import closing_pair
 
 import regionreach_jax as rr
 from regionreach_jax import controller, integrate, solvers
@@ -182,21 +183,7 @@ def test_ensemble_member_equals_its_single_run():
 def test_barrier_time_is_located_inside_the_step():
     """Two force-free robots (beyond R until the step) closing at 2 v: the crossing of d = r
     on the step's Hermite interpolant is exact for straight lines."""
-    scenario = rr.Scenario.from_dict(
-        {
-            "t_final": 0.01,
-            "robots": {
-                "model": "double_integrator",
-                "theta": [1.0],
-                "theta_hat0": [1.0],
-                "x0": [[-0.3, 0.0], [0.3, 0.0]],
-                "v0": [[100.0, 0.0], [-100.0, 0.0]],
-            },
-            "graph": {"kind": "path", "pinned": [0, 1]},
-            "gains": {"Gamma": [1.0]},
-            "region": {"reference": {"kind": "static"}},
-        }
-    )
+    scenario = closing_pair(100.0, 0.01)
     cfg, params = scenario.config(), scenario.params()
     old = controller.initial_state(params)
     h = jnp.asarray(0.004)
