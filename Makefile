@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-slow bench report lint clean
+.PHONY: demo test test-fast test-slow test-min bench report lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,11 +15,31 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/regionreach simulate --preset paper --out out/paper
 
+# The whole suite, the slow checks of the headline claims included (what CI runs).
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
+# The quick development loop: everything but the tests marked slow.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -q -m 'not slow'
+
 test-slow: $(STAMP)
 	$(BIN)/python -m pytest -q -m slow
+
+# The fast tests in a separate venv with every dependency at exactly its floor in pyproject.toml.
+MIN_VENV := .venv-min
+$(MIN_VENV)/.installed: pyproject.toml
+	test -x $(MIN_VENV)/bin/python || $(PYTHON) -m venv $(MIN_VENV)
+	$(MIN_VENV)/bin/python -m pip install --quiet --upgrade pip
+	$(PYTHON) -c "import re, tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+	deps = p['dependencies'] + p['optional-dependencies']['test']; \
+	print('\\n'.join(re.sub(r'>=', '==', d) for d in deps))" > $(MIN_VENV)/floors.txt
+	$(MIN_VENV)/bin/python -m pip install --quiet -c $(MIN_VENV)/floors.txt -e '.[test]'
+	touch $@
+
+test-min: $(MIN_VENV)/.installed
+	$(MIN_VENV)/bin/python -m pip list | grep -iE '^(jax|jaxlib|optax|numpy|scipy|matplotlib|tomli.w|tqdm) '
+	$(MIN_VENV)/bin/python -m pytest -q -m 'not slow' -p no:cacheprovider
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/single_run.py
@@ -31,4 +51,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check regionreach_jax tests benchmarks
 
 clean:
-	rm -rf $(VENV) out build *.egg-info
+	rm -rf $(VENV) $(MIN_VENV) out build *.egg-info

@@ -66,11 +66,15 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _use_all_cores():
+def _use_all_cores(args):
     """On CPU one XLA program uses about one core: split ensembles over one host device per
-    core (unless the user set XLA_FLAGS). Must run before JAX initialises its backend."""
+    core (unless the user set XLA_FLAGS). Must run before JAX initialises its backend, so only
+    a real command line does it: ``main([...])`` called from Python (a notebook, a test) leaves
+    the caller's environment alone, where the flag could no longer take effect anyway."""
     import os
 
+    if not args.own_process:
+        return
     flags = os.environ.get("XLA_FLAGS", "")
     if "xla_force_host_platform_device_count" not in flags:
         count = os.cpu_count() or 1
@@ -78,7 +82,7 @@ def _use_all_cores():
 
 
 def cmd_sweep(args) -> int:
-    _use_all_cores()
+    _use_all_cores(args)
     dtype = _enable_dtype(args.f32)
     from . import sweep as sweep_lib
 
@@ -160,7 +164,7 @@ def cmd_bench(args, extra) -> int:
 
 
 def cmd_report(args) -> int:
-    _use_all_cores()
+    _use_all_cores(args)
     _enable_dtype(False)
     from . import report
 
@@ -247,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args, extra = build_parser().parse_known_args(argv)
+    args.own_process = argv is None  # the console script, not a call from Python
     if extra and args.func is not cmd_bench:
         build_parser().parse_args(argv)  # reports the unknown arguments and exits
     try:

@@ -11,7 +11,16 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import os  # noqa: E402
+
+import hypothesis  # noqa: E402
 import pytest  # noqa: E402
+
+# Property tests draw the same examples on every run (a failure reproduces, CI never flakes);
+# HYPOTHESIS_PROFILE=explore draws fresh ones to hunt for new counterexamples.
+hypothesis.settings.register_profile("derandomized", derandomize=True, database=None)
+hypothesis.settings.register_profile("explore", derandomize=False)
+hypothesis.settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "derandomized"))
 
 import regionreach_jax as rr  # noqa: E402
 
@@ -19,6 +28,17 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 SHORT = 0.1  # seconds of simulated time in unit tests (100 RK4 steps)
+
+# Where the literal paper model escapes with RK4 at dt = 1e-3. The exact step moves with the
+# order of floating-point sums (1.009-1.010 s on the builds seen so far); the band is the
+# measured spread of 31 of 32 float64 runs from x0 moved by 1e-7 (test_slow), so a test
+# fails on a changed model, not on a changed summation order.
+PAPER_ESCAPE_BAND = (0.97, 1.05)
+
+
+def in_escape_band(t) -> bool:
+    low, high = PAPER_ESCAPE_BAND
+    return t is not None and low <= float(t) <= high
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SHORT, closing_pair
+from conftest import SHORT, closing_pair, in_escape_band
 
 import regionreach_jax as rr
 from regionreach_jax import controller, integrate
@@ -202,7 +202,7 @@ def test_paper_preset_diverges_near_one_second_and_freezes(paper):
     result = rr.simulate(paper.replace(t_final=2.0))
     m = result.metrics
     assert m["diverged"] and not m["completed"] and not m["barrier_crossed"]
-    assert 0.95 <= m["event_time"] <= 1.05
+    assert in_escape_band(m["event_time"]), m["event_time"]
     assert m["event_robots"] and "alpha" in m["event_fields"]
     assert m["final_time"] == pytest.approx(m["event_time"] - 1e-3)
     for name in controller.STATE_FIELDS:  # frozen at the last good state: all finite
@@ -250,3 +250,17 @@ def test_completed_run_metrics_static_region():
     assert m["completed"] and m["status"] == "completed"
     assert m["time_all_inside"] == 0.0 and m["fraction_inside_final"] == 1.0
     assert m["event_time"] is None and m["final_time"] == pytest.approx(0.1)
+
+
+def test_a_float32_run_follows_the_float64_run(paper_short):
+    """float32 on request: the whole state is float32, the run completes, and it stays within
+    float32's round-off grown over 100 steps of the float64 run (measured: at most 1.2e-6 of
+    each field's scale, in alpha; the bound leaves a factor 8)."""
+    r64 = rr.simulate(paper_short)
+    r32 = rr.simulate(paper_short, dtype=jnp.float32)
+    assert r32.metrics["completed"] and r32.metrics["final_time"] == pytest.approx(SHORT)
+    for name in controller.STATE_FIELDS:
+        assert r32.trajectory[name].dtype == np.float32, name
+        scale = np.max(np.abs(r64.trajectory[name])) + 1e-30
+        gap = np.max(np.abs(r32.trajectory[name] - r64.trajectory[name])) / scale
+        assert gap < 1e-5, (name, gap)

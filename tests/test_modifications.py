@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import in_escape_band
 
 import regionreach_jax as rr
 from regionreach_jax import controller
@@ -108,7 +109,7 @@ def test_all_options_off_is_the_paper_model(paper):
 
     scenario = paper.replace(t_final=1.1, save_every=100)
     result = rr.simulate(scenario)
-    assert result.metrics["event_time"] == pytest.approx(1.010)
+    assert in_escape_band(result.metrics["event_time"]), result.metrics["event_time"]
     assert result.metrics["event_values"]["alpha"] > 1e20
     states = NumpyClosedLoop(scenario.data).run(scenario.data, 1000, 1e-3)[::100]
     for name in controller.STATE_FIELDS:

@@ -5,6 +5,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import in_escape_band
 
 import regionreach_jax as rr
 from regionreach_jax import cli
@@ -15,7 +16,7 @@ def test_paper_preset_full_run_reports_the_escape(tmp_path):
     out = tmp_path / "paper"
     assert cli.main(["simulate", "--preset", "paper", "--out", str(out), "--quiet"]) == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["diverged"] and m["event_time"] == pytest.approx(1.010)
+    assert m["diverged"] and in_escape_band(m["event_time"]), m["event_time"]
     assert m["event_values"]["alpha"] > 1e20  # alpha runs away within the event step
     assert m["min_distance"] > 0.1  # the barrier held until the escape
 

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import in_escape_band
 
 from regionreach_jax import cli
 from regionreach_jax import tune as tune_lib
@@ -126,11 +127,11 @@ def test_checkpointed_and_plain_gradients_agree(close_spec):
 
 @pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
 def test_a_diverging_run_scores_worse_than_any_completed_one_with_finite_gradients():
-    # The literal paper model escapes at t = 1.010 s.
+    # The literal paper model escapes near t = 1.01 s.
     spec = _spec(["gains.K", "gains.eta"], overrides={"t_final": 1.05}, checkpoint_every=50)
     (value, terms), grads = tune_lib.objective(spec, gradient=True)(_start(spec))
     assert not bool(terms["completed"])
-    assert float(terms["t_stop"]) == pytest.approx(1.009)
+    assert in_escape_band(terms["t_stop"]), float(terms["t_stop"])
     assert float(value) >= spec.loss.cap  # completed runs score below cap
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
 
