@@ -1,4 +1,4 @@
-"""Collision avoidance (MODEL.md eqs. 8-9): the pair potential V_ij and its gradient.
+"""Collision avoidance (docs/MODEL.md eqs. 8-9): the pair potential V_ij and its gradient.
 
 For ``d = |x_i - x_j|``, avoidance radius ``r`` and sensing radius ``R > r``:
 

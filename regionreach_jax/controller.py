@@ -1,4 +1,4 @@
-"""The closed loop of MODEL.md (eqs. 10-18) as one vector field ``(t, state, params) -> rate``.
+"""The closed loop of docs/MODEL.md (eqs. 10-18) as one vector field ``(t, state, params) -> rate``.
 
 Symbols (robot ``i``; all sums over graph edges, see :mod:`regionreach_jax.graph`):
 

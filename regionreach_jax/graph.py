@@ -1,6 +1,6 @@
 """The communication graph: an undirected weighted graph over robots plus pinning weights.
 
-Paper symbols (MODEL.md "Graph"):
+Paper symbols (docs/MODEL.md "Graph"):
 
 * ``a_ij = a_ji >= 0``: edge weights between robots ``i`` and ``j`` (``a_ii = 0``).
 * ``a_i0 >= 0``: pinning weight; ``a_i0 > 0`` means robot ``i`` measures the region itself.

@@ -1,6 +1,6 @@
 """The moving target region: constraint functions, the potential P, and the reference x_0(t).
 
-Paper symbols (MODEL.md "Region", eqs. 2-7):
+Paper symbols (docs/MODEL.md "Region", eqs. 2-7):
 
 * ``f_k(Δ) <= 0``: constraint ``k`` about its reference point ``x_0 + c_k``; the region is the
   intersection of all constraints.

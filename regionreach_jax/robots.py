@@ -1,4 +1,4 @@
-"""Lagrangian robot models (MODEL.md eq. 1) and their regressor.
+"""Lagrangian robot models (docs/MODEL.md eq. 1) and their regressor.
 
 ``M_i(x) ẍ + C_i(x, ẋ) ẋ + D_i(x) ẋ + g_i(x) = τ_i``, each term linear in the parameter
 vector ``θ_i``. A model is written once as ``M, C, D, g`` in terms of ``θ``; the regressor

@@ -13,7 +13,7 @@ R_AV, R_SENSE = 0.1, 0.5
 
 
 def hand_force(diff, r, R):
-    """MODEL.md eq. 9 written out."""
+    """docs/MODEL.md eq. 9 written out."""
     d2 = float(np.sum(diff**2))
     if d2 <= r**2 or d2 >= R**2:
         return np.zeros(2)

@@ -66,7 +66,7 @@ def test_mass_matrix_symmetric_positive_definite(x):
     M = np.array(TWO_LINK.mass_matrix(TWO_LINK.geometry([x[0], x[1]]), [7.0, 2.0, 2.0, 2.0]), dtype=float)
     np.testing.assert_allclose(M, M.T)
     assert np.all(np.linalg.eigvalsh(M) > 0)
-    # det M = 6 - 4 sin(2 x_y) >= 2 (MODEL.md)
+    # det M = 6 - 4 sin(2 x_y) >= 2 (docs/MODEL.md)
     np.testing.assert_allclose(np.linalg.det(M), 6 - 4 * np.sin(2 * float(x[1])), atol=1e-12)
 
 
