@@ -9,14 +9,15 @@ Public API::
 
 from .controller import Config, InitialConditions, Params, State, closed_loop, initial_state
 from .graph import Graph, lambda_min, make_graph
-from .integrate import Carry, Monitors, init_carry, rk4, rollout
-from .metrics import summarize
+from .integrate import STATUS_NAMES, Carry, Monitors, init_carry, rk4, rollout
+from .metrics import status_names, summarize
 from .scenario import Scenario, load_scenario, preset, resolve
 from .simulation import Result, fig1_claims, simulate, theorem_condition
 from .sweep import load_sweep, parse_sweep
 from .tune import TuneResult, load_tune, parse_tune
 
 __all__ = [
+    "STATUS_NAMES",
     "Carry",
     "Config",
     "Graph",
@@ -43,6 +44,7 @@ __all__ = [
     "rk4",
     "rollout",
     "simulate",
+    "status_names",
     "summarize",
     "theorem_condition",
 ]

@@ -46,15 +46,19 @@ from . import neighbors as nbr
 from .controller import STATE_FIELDS, Aux, Config, Params, State, closed_loop, initial_state
 from .solvers import SOLVERS, StepControl, embedded_step, error_ratio, next_step_size, rk4
 
-RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS = 0, 1, 2, 3, 4
+RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS, INCOMPLETE = 0, 1, 2, 3, 4, 5
 STATUS_NAMES = {
     RUNNING: "completed",
     BARRIER_CROSSED: "barrier_crossed",
     DIVERGED: "diverged",
     STALLED: "stalled",
     MAX_STEPS: "max_steps",
+    INCOMPLETE: "incomplete",
 }
-"""Status codes of the carried monitors and their names (``metrics.json``, ``results.csv``)."""
+"""The one table of status codes and names. The carried monitors hold codes 0-4 (0: no
+event so far); ``metrics.summarize`` returns ``status_code``, where 0 means completed and
+:data:`INCOMPLETE` a run stopped short of ``t_final`` with no event; ``Result.metrics``,
+``metrics.json`` and ``results.csv`` hold the names (``metrics.status_names`` maps codes)."""
 
 _CONTROL_NAME = "step_control"  # the error ratios, saved (not recomputed) by checkpointed scans
 _LOCATE_ITERATIONS = 30  # bisection halvings of the barrier's step: 1e-9 of the step

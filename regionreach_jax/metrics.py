@@ -24,8 +24,14 @@ keeps no trajectory has the same metrics as a single run. Keys:
 ``steps``                  accepted steps;  ``rejected_steps``: attempts the error test rejected
 ``final_step_size``        the step size the run would take next (``dt`` for RK4)
 ``status``                 ``completed``, ``barrier_crossed``, ``diverged``, ``stalled``,
-                           ``max_steps`` (the adaptive step budget ran out before ``t_final``)
+                           ``max_steps`` (the adaptive step budget ran out before ``t_final``),
+                           ``incomplete`` (stopped short of ``t_final`` with no event)
 =========================  ====================================================================
+
+:func:`summarize` works on arrays (under ``jit``/``vmap``), so it returns ``status_code``, an
+int array whose names are ``integrate.STATUS_NAMES`` (also ``rr.STATUS_NAMES``);
+:func:`status_names` maps an array of codes to names, and :func:`to_python` (``Result.metrics``,
+``metrics.json``, ``results.csv``) gives the name as ``status``.
 
 "Final" means the last good state: after an event the state is frozen there.
 """
@@ -40,7 +46,7 @@ import numpy as np
 
 from . import integrate, regions
 from .controller import STATE_FIELDS, Config, Params
-from .integrate import BARRIER_CROSSED, DIVERGED, RUNNING, STALLED, STATUS_NAMES, Carry
+from .integrate import BARRIER_CROSSED, DIVERGED, INCOMPLETE, RUNNING, STALLED, STATUS_NAMES, Carry
 
 FLOAT_KEYS = (
     "min_distance",
@@ -94,7 +100,7 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
         "final_time": t_end,
         "steps": mon.steps_done,
         "rejected_steps": clock.rejected,
-        "status": mon.status,
+        "status_code": jnp.where((mon.status == RUNNING) & ~completed, INCOMPLETE, mon.status),
         "event_step": mon.event_step,
         "steps_done": mon.steps_done,
         "event_robots": mon.event_robots,
@@ -127,7 +133,7 @@ def to_python(metrics: dict, dt: float | None = None) -> dict:
         out[key] = None if np.isnan(value) else value
     for key in INT_KEYS:
         out[key] = int(np.asarray(metrics[key]))
-    status = int(np.asarray(metrics["status"]))
+    status = int(np.asarray(metrics["status_code"]))
     if dt is not None:
         event_step = int(np.asarray(metrics["event_step"]))
         if event_step >= 0 and status != BARRIER_CROSSED:
@@ -135,8 +141,8 @@ def to_python(metrics: dict, dt: float | None = None) -> dict:
         out["final_time"] = int(np.asarray(metrics["steps_done"])) * dt
     for key in BOOL_KEYS:
         out[key] = bool(np.asarray(metrics[key]))
-    out["status"] = "completed" if out["completed"] else (STATUS_NAMES[status] if status else "incomplete")
-    has_event = status != RUNNING
+    out["status"] = STATUS_NAMES[status]
+    has_event = status not in (RUNNING, INCOMPLETE)
     out["event_robots"] = np.flatnonzero(np.asarray(metrics["event_robots"])).tolist() if has_event else None
     out["event_fields"] = (
         [name for name, bad in zip(STATE_FIELDS, np.asarray(metrics["event_fields"])) if bad]
@@ -149,6 +155,14 @@ def to_python(metrics: dict, dt: float | None = None) -> dict:
         else None
     )
     return out
+
+
+def status_names(status_code) -> np.ndarray:
+    """Names of an array of :func:`summarize` ``status_code`` values (any shape)."""
+    codes = np.asarray(status_code)
+    return (
+        np.vectorize(STATUS_NAMES.__getitem__, otypes=[object])(codes) if codes.size else codes.astype(object)
+    )
 
 
 def _json_float(value):

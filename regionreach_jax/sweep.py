@@ -23,6 +23,7 @@ import functools
 import hashlib
 import itertools
 import json
+import math
 import os
 import pathlib
 import tomllib
@@ -39,6 +40,11 @@ MODES = ("grid", "zip", "random")
 _AXIS_KINDS = ("values", "linspace", "logspace", "uniform", "loguniform")
 STATUS_COLUMN = "status"
 IC_AXIS = "initial_conditions"
+MAX_MEMBERS = 2_000_000
+"""Default cap on a sweep's members (and any one axis' count), checked before anything is
+allocated: a typo such as ``linspace = [1, 2, 1e12]`` gets an error, not a MemoryError. Each
+member's values are held in memory (tens of bytes per axis), so 2e6 members of 8 axes take
+about 0.5 GB; a sweep file raises the cap with a top-level ``max_members = N``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +78,15 @@ class SweepSpec:
         return {key: values[index] for key, values in self.axes.items() if key != IC_AXIS}
 
 
-def _axis_values(key, spec, mode, rng, samples):
+def _check_count(name: str, count: int, limit: int):
+    if count > limit:
+        raise ValueError(
+            f"{name}: {count:,} members exceed the sweep limit of {limit:,} "
+            "(set max_members = N at the top of the sweep file to allow more)"
+        )
+
+
+def _axis_values(key, spec, mode, rng, samples, limit):
     if not isinstance(spec, dict) or len(spec) != 1 or next(iter(spec)) not in _AXIS_KINDS:
         raise ValueError(f"axes.{key}: expected one of {{{', '.join(_AXIS_KINDS)} = ...}}, got {spec!r}")
     kind, arg = next(iter(spec.items()))
@@ -90,6 +104,7 @@ def _axis_values(key, spec, mode, rng, samples):
         start, stop, count = arg
         if count != int(count) or count < 1:
             raise ValueError(f"axes.{key}.{kind}: count must be a positive integer, got {count!r}")
+        _check_count(f"axes.{key}.{kind}", int(count), limit)
         fn = np.linspace if kind == "linspace" else np.logspace
         return fn(start, stop, int(count)).tolist()
     if mode != "random":
@@ -129,7 +144,8 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
       ValueError: naming the offending key (unknown field, empty axis, bad count, a value
         that makes the scenario invalid, an axis that changes the static structure).
     """
-    known = {"base", "mode", "samples", "seed", "overrides", "axes", "initial_conditions", "recheck"}
+    known = {"base", "mode", "samples", "seed", "max_members", "overrides", "axes"}
+    known |= {"initial_conditions", "recheck"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"{unknown[0]}: unknown sweep key (known: {sorted(known)})")
@@ -140,23 +156,32 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
     seed = data.get("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool):
         raise ValueError(f"seed: expected an integer, got {seed!r}")
+    limit = data.get("max_members", MAX_MEMBERS)
+    if not isinstance(limit, int) or isinstance(limit, bool) or limit < 1:
+        raise ValueError(f"max_members: expected a positive integer, got {limit!r}")
     samples = data.get("samples")
     if mode == "random":
         if not isinstance(samples, int) or isinstance(samples, bool) or samples < 1:
             raise ValueError(f"samples: mode = 'random' needs a positive integer count, got {samples!r}")
+        _check_count("samples", samples, limit)
     elif samples is not None:
         raise ValueError("samples: only used with mode = 'random'")
     axes_in = data.get("axes", {})
     if not isinstance(axes_in, dict):
         raise ValueError("axes: expected a table")
     rng = np.random.default_rng(seed)
-    raw = {key: _axis_values(key, spec, mode, rng, samples) for key, spec in axes_in.items()}
+    raw = {key: _axis_values(key, spec, mode, rng, samples, limit) for key, spec in axes_in.items()}
     ic = _parse_ic(data.get("initial_conditions", {}))
+    _check_count("initial_conditions.perturbations", ic["perturbations"], limit)
     if ic["perturbations"] > 0:
         raw[IC_AXIS] = list(range(ic["perturbations"]))
     if not raw:
         raise ValueError("axes: a sweep needs at least one axis (or initial_conditions.perturbations > 0)")
     if mode == "grid":
+        counts = {k: len(v) for k, v in raw.items()}
+        if math.prod(counts.values()) > limit:
+            product = " x ".join(f"{k} ({n:,})" for k, n in counts.items())
+            _check_count(f"mode = 'grid', axes {product}", math.prod(counts.values()), limit)
         keys = list(raw)
         combos = list(itertools.product(*(raw[k] for k in keys)))
         axes = {k: [c[i] for c in combos] for i, k in enumerate(keys)}
@@ -459,7 +484,7 @@ def run_members(
 
 def metric_rows(batched: dict, dt: float) -> list[dict]:
     """One JSON-ready metrics dict per member (the member axis is the last)."""
-    batch = batched["status"].shape[-1]
+    batch = batched["status_code"].shape[-1]
     return [metrics.to_python({k: v[..., i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
 
 

@@ -1,6 +1,7 @@
 """Sweeps: expansion, validation, batched members equal single runs, isolation, resumption."""
 
 import csv
+import os
 
 import numpy as np
 import pytest
@@ -64,6 +65,29 @@ def test_initial_condition_perturbations_keep_robots_apart():
         ({"mode": "random", "axes": {"gains.eta": {"uniform": [0, 1]}}}, "samples: mode = 'random' needs"),
         ({"base": "nonexistent"}, "neither a preset"),
         ({}, "at least one axis"),
+        # Sizes beyond the member limit are refused before anything is allocated.
+        (
+            {"axes": {"gains.eta": {"linspace": [1, 2, 1e12]}}},
+            r"axes.gains.eta.linspace: 1,000,000,000,000 members exceed the sweep limit of 2,000,000",
+        ),
+        (
+            {
+                "max_members": 50,
+                "axes": {
+                    "gains.eta": {"logspace": [0, 1, 10]},
+                    "gains.K": {"values": [1, 2]},
+                    "gains.gamma": {"linspace": [1, 2, 3]},
+                },
+            },
+            r"mode = 'grid', axes gains.eta \(10\) x gains.K \(2\) x gains.gamma \(3\): 60 members exceed "
+            r"the sweep limit of 50 \(set max_members",
+        ),
+        (
+            {"mode": "random", "samples": 10**9, "axes": {"gains.eta": {"uniform": [0, 1]}}},
+            "samples: 1,000,000,000",
+        ),
+        ({"initial_conditions": {"perturbations": 10**8}}, "initial_conditions.perturbations: 100,000,000"),
+        ({"max_members": 0, "axes": {"gains.eta": {"values": [1.0]}}}, "max_members: expected a positive"),
     ],
 )
 def test_malformed_sweeps_get_clear_errors(extra, message):
@@ -116,16 +140,18 @@ def test_each_member_equals_its_single_run_and_a_bad_member_spoils_nothing(mixed
                 np.testing.assert_allclose(row[key], single[key], rtol=1e-12, err_msg=f"member {i} {key}")
 
 
-def test_member_blocks_and_padding_change_no_result(mixed):
-    """Five members in blocks of two (three blocks, the last padded) equal one block of five."""
+def test_member_blocks_and_padding_change_no_result(mixed, mixed_rows):
+    """Five members in blocks of two (three blocks, the last padded) equal one block of five,
+    and the array status codes name the statuses of the rows (one table, rr.STATUS_NAMES)."""
     import jax.numpy as jnp
 
     cfg = mixed.base.config()
     params = sw.member_params(mixed, range(5), jnp.float64)
     whole = sw.run_members(cfg, params, block_size=8)
     blocked = sw.run_members(cfg, params, block_size=2)
-    assert whole["status"].shape == blocked["status"].shape == (5,)
+    assert whole["status_code"].shape == blocked["status_code"].shape == (5,)
     assert whole.keys() == blocked.keys()
+    assert list(rr.status_names(whole["status_code"])) == [r["status"] for r in mixed_rows[:5]]
     for key in whole:
         np.testing.assert_allclose(blocked[key], whole[key], rtol=1e-12, err_msg=key)
 
@@ -188,7 +214,9 @@ def test_cli_sweep_and_plot(tmp_path, capsys):
         '[axes]\n"gains.eta" = { logspace = [-1, 1, 2] }\n"gains.gamma" = { values = [5.0, 15.0] }\n'
     )
     out = tmp_path / "out"
+    flags = os.environ.get("XLA_FLAGS")
     assert cli.main(["sweep", str(sweep_file), "--out", str(out), "--chunk-size", str(CHUNK), "--quiet"]) == 0
+    assert os.environ.get("XLA_FLAGS") == flags  # a call from Python leaves the environment alone
     assert "4 members: 4 completed" in capsys.readouterr().out
     assert (
         cli.main(
@@ -300,3 +328,16 @@ def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys)
     (row,) = sw.sweep(literal)
     assert row["rk4_status"] == "diverged" and row["status"] in ("stalled", "diverged")
     assert 1.1 <= row["event_time"] <= 1.25
+
+
+def test_a_float32_sweep_follows_the_float64_one(mixed_rows):
+    """float32 on request: the same statuses, and metrics within float32's round-off grown
+    over the run (the largest gap measured here is about 1e-6 relative)."""
+    import jax.numpy as jnp
+
+    mixed32 = sw.parse_sweep({**BASE, **MIXED})
+    rows32 = sw.sweep(mixed32, chunk_size=CHUNK, dtype=jnp.float32)
+    assert [r["status"] for r in rows32] == [r["status"] for r in mixed_rows]
+    for row32, row64 in zip(rows32, mixed_rows):
+        for key in ("min_distance", "final_min_distance", "final_max_velocity_error", "max_alpha"):
+            assert row32[key] == pytest.approx(row64[key], rel=1e-4), key
