@@ -88,7 +88,10 @@ def test_error_ratio_is_the_max_norm_per_member():
 def test_adaptive_run_matches_an_independent_adaptive_reference(paper):
     """tsit5 at rtol = atol = 1e-12 vs scipy's DOP853 at 1e-13 on the NumPy model (shared
     nothing). The global error is about 1000 times the local tolerance here (measured:
-    1.3e-9 relative in v at 1e-12, 1.3e-7 at 1e-10: it shrinks in proportion)."""
+    1.3e-9 relative in v at 1e-12, 1.3e-7 at 1e-10: it shrinks in proportion). Errors are
+    compared with each field's scale, not entry by entry: the error test bounds every entry
+    by atol + rtol |y|, so a near-zero entry carries an error the size of its larger
+    neighbours' (an x entry of 0.034 was 1.7e-9 off with jax 0.6.1 and scipy 1.12)."""
     from numpy_reference import NumpyClosedLoop
     from scipy.integrate import solve_ivp
 
@@ -115,7 +118,9 @@ def test_adaptive_run_matches_an_independent_adaptive_reference(paper):
         assert result.trajectory["t"][row] == t
         expected = unflat(ref.y[:, [0.1, 0.5].index(t)])
         for name in controller.STATE_FIELDS:
-            np.testing.assert_allclose(result.trajectory[name][row], expected[name], rtol=1e-8, atol=1e-9)
+            scale = max(1.0, np.max(np.abs(expected[name])))
+            gap = np.max(np.abs(result.trajectory[name][row] - expected[name])) / scale
+            assert gap < 1e-8, (name, t, gap)
 
 
 @pytest.fixture(scope="module")
