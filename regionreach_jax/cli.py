@@ -60,9 +60,28 @@ def cmd_simulate(args) -> int:
     summary = summary_lines(result)
     (out / "summary.txt").write_text("\n".join(summary) + "\n")
     print("\n".join(summary))
-    print(
-        f"wrote {out}/: metrics.json, trajectory.npz, scenario.toml, figure.png, diagnostics.png, summary.txt"
+    written = "metrics.json, trajectory.npz, scenario.toml, figure.png, diagnostics.png, summary.txt"
+    if args.animate:
+        from .animation import animate
+
+        written += ", " + animate(out, out / "animation.gif", progress=not args.quiet).name
+    print(f"wrote {out}/: {written}")
+    return 0
+
+
+def cmd_animate(args) -> int:
+    from .animation import animate
+
+    path = animate(
+        args.dir,
+        args.out,
+        fps=args.fps,
+        every=args.every,
+        max_frames=args.max_frames,
+        max_robots=args.max_robots,
+        progress=not args.quiet,
     )
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
     return 0
 
 
@@ -201,8 +220,19 @@ def build_parser() -> argparse.ArgumentParser:
         choices=["auto", "all-pairs", "neighbor-list"],
         help="collision sums over all pairs or a neighbour list (default: the scenario's, auto by N)",
     )
+    sim.add_argument("--animate", action="store_true", help="also write animation.gif (see `animate`)")
     _add_run_options(sim)
     sim.set_defaults(func=cmd_simulate)
+
+    an = sub.add_parser("animate", help="animate a `simulate` output folder as a GIF or MP4")
+    an.add_argument("dir", help="a folder written by `regionreach simulate`")
+    an.add_argument("--out", help="FILE.gif or FILE.mp4 (default DIR/animation.gif; MP4 needs ffmpeg)")
+    an.add_argument("--fps", type=int, default=20, help="frames per second (default 20)")
+    an.add_argument("--every", type=int, help="one frame every K saved rows (default: fit --max-frames)")
+    an.add_argument("--max-frames", type=int, default=200, help="at most this many frames (default 200)")
+    an.add_argument("--max-robots", type=int, default=200, help="details for a sample of this many robots")
+    an.add_argument("--quiet", action="store_true", help="no progress bar")
+    an.set_defaults(func=cmd_animate)
     sw = sub.add_parser("sweep", help="run a batched sweep of scenarios (resumable)")
     sw.add_argument("file", help="sweep file (.toml)")
     sw.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")

@@ -521,11 +521,21 @@ def _earliest_save(cfg: Config, carry: Carry):
     return jnp.min(jnp.where(finished(cfg, carry), num_blocks(cfg) + 1, carry.clock.next_save))
 
 
-def saved_row(carry: Carry) -> dict:
-    """One trajectory row: time and every state field."""
+def saved_row(cfg: Config, params: Params, carry: Carry) -> dict:
+    """One trajectory row: time, every state field, and the control ``tau`` there.
+
+    ``tau`` costs one vector-field evaluation per saved row (one in ``save_every`` steps'
+    four or more); carrying it spares the figures a compile and a pass over the rows."""
     row = {name: getattr(carry.state, name) for name in STATE_FIELDS}
     row["t"] = carry.clock.t
+    row["tau"] = closed_loop(cfg)(carry.clock.t, carry.state, params, carry.neighbors)[1].tau
     return row
+
+
+@functools.partial(jax.jit, static_argnames="cfg")
+def first_row(params: Params, carry: Carry, *, cfg: Config) -> dict:
+    """Jitted :func:`saved_row` of a run's starting carry."""
+    return saved_row(cfg, params, carry)
 
 
 def make_segment(cfg: Config, blocks: int, *, save: bool = True):
@@ -547,7 +557,7 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True):
         def body(carry, _):
             stopped = jnp.all(finished(cfg, carry))
             carry = jax.lax.cond(stopped, lambda c: c, lambda c: block(params, c), carry)
-            return carry, (saved_row(carry) if save else None)
+            return carry, (saved_row(cfg, params, carry) if save else None)
 
         return jax.lax.scan(body, carry, None, length=blocks)
 
@@ -576,14 +586,18 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
             c = attempt(params, c)
             landed = jnp.all(c.clock.next_save > before)
             rows = jax.lax.cond(
-                landed, lambda r: write(r, jnp.max(before) - first, saved_row(c)), lambda r: r, rows
+                landed,
+                lambda r: write(r, jnp.max(before) - first, saved_row(cfg, params, c)),
+                lambda r: r,
+                rows,
             )
             return c, rows
 
-        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), saved_row(carry))
+        row = saved_row(cfg, params, carry)
+        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), row)
         carry, rows = jax.lax.while_loop(lambda loop: pending(loop[0]), body, (carry, empty))
         filled = jnp.arange(blocks) < carry.clock.next_save - first
-        last = saved_row(carry)
+        last = saved_row(cfg, params, carry)
         rows = jax.tree.map(
             lambda buf, v: jnp.where(filled.reshape((blocks,) + (1,) * v.ndim), buf, v[None]), rows, last
         )
@@ -617,7 +631,7 @@ def rollout(cfg: Config, params: Params, *, save: bool = True):
     carry0 = init_carry(cfg, params)
     carry, rows = make_segment(cfg, num_blocks(cfg), save=save)(params, carry0)
     if save:
-        first = saved_row(carry0)
+        first = saved_row(cfg, params, carry0)
         rows = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rows)
     return carry, rows
 

@@ -7,6 +7,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 
 from .simulation import reference_along  # noqa: E402
 
@@ -38,6 +40,30 @@ def _nearest_neighbor_distances(x):
     return np.stack([cKDTree(row).query(row, k=2)[0][:, 1] for row in np.asarray(x)])
 
 
+# Fixed margins for the 2 x 2 panels: tight_layout measured every tick label's extent and
+# took half of a figure's time.
+_GRID = {"left": 0.06, "right": 0.985, "bottom": 0.06, "top": 0.92, "wspace": 0.16, "hspace": 0.26}
+
+
+def _lines(ax, x, y, colors=None, lw=0.8, **kwargs):
+    """Draw ``y[:, k]`` against ``x[:, k]`` (or a shared ``x [T]``) for every column k as one
+    LineCollection: one artist instead of one ``plot`` per robot or pair."""
+    y = np.asarray(y, float)
+    x = np.broadcast_to(np.asarray(x, float).reshape(len(x), -1), y.shape)
+    segments = np.stack([x, y], axis=-1).transpose(1, 0, 2)  # [K, T, 2]
+    lines = LineCollection(segments, colors=colors, linewidths=lw, **kwargs)
+    ax.add_collection(lines)
+    finite = np.isfinite(y) & np.isfinite(x)
+    if finite.any():
+        ax.update_datalim(np.stack([x[finite], y[finite]], -1))
+        ax.autoscale_view()
+    return lines
+
+
+def _default_colors(count):
+    return plt.cm.tab10(np.arange(count) % 10)
+
+
 def _mark_event(ax, result):
     m = result.metrics
     if m["event_time"] is not None:
@@ -53,34 +79,46 @@ def fig1(result, path=None, title=None):
     n = x.shape[1]
     r, R = data["collision"]["r"], data["collision"]["R"]
     constraints = data["region"].get("constraints", [data["region"]])
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9), gridspec_kw=_GRID)
     ax = axes[0, 0]
-    colors = plt.cm.tab10(np.arange(n) % 10)
-    paths = range(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    paths = np.arange(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    colors = _default_colors(n)[paths]
     if n > _MAX_PATHS:
         ax.hexbin(x[-1, :, 0], x[-1, :, 1], gridsize=60, cmap="Greys", mincnt=1)
-    for i in paths:
-        ax.plot(x[:, i, 0], x[:, i, 1], color=colors[i], lw=1, label=f"robot {i}" if n <= 10 else None)
-        ax.plot(x[0, i, 0], x[0, i, 1], "o", color=colors[i], ms=4)
-        ax.plot(
-            x[-1, i, 0], x[-1, i, 1], "x" if not result.metrics["completed"] else "s", color=colors[i], ms=6
-        )
+    _lines(ax, x[:, paths, 0], x[:, paths, 1], colors=colors, lw=1)
+    ax.scatter(x[0, paths, 0], x[0, paths, 1], color=colors, s=16, marker="o")
+    ax.scatter(
+        x[-1, paths, 0],
+        x[-1, paths, 1],
+        color=colors,
+        s=36,
+        marker="s" if result.metrics["completed"] else "x",
+    )
     centers, _ = reference_along(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
-    for k, c in enumerate(centers):
-        for con in constraints:
-            ax.plot(*_region_outline(con, c), color="0.4", lw=1, ls="--" if k < len(centers) - 1 else "-")
+    outlines = [_region_outline(con, c) for c in centers for con in constraints]
+    styles = ["--" if k < len(centers) - 1 else "-" for k in range(len(centers)) for _ in constraints]
+    _lines(
+        ax,
+        np.stack([o[0] for o in outlines], 1),
+        np.stack([o[1] for o in outlines], 1),
+        "0.4",
+        1,
+        linestyles=styles,
+    )
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_title("(a) robot paths and the region at 5 times")
     ax.set_xlabel("x")
     ax.set_ylabel("y")
     if n <= 10:
-        ax.legend(fontsize=7, loc="best")
+        handles = [Line2D([], [], color=colors[k], lw=1) for k in range(len(paths))]
+        ax.legend(handles, [f"robot {i}" for i in paths], fontsize=7, loc="best")
 
     ax = axes[0, 1]
     if n * (n - 1) // 2 <= _MAX_DISTANCE_PAIRS:
         d = _pairwise_distances(x)
         if d.shape[1] <= _MAX_PAIRS:
-            ax.semilogy(t, d, lw=0.8)
+            ax.set_yscale("log")
+            _lines(ax, t, d, colors=_default_colors(d.shape[1]))
         elif d.shape[1]:
             ax.semilogy(t, d.min(-1), color="k", lw=1.2, label="min over pairs")
             ax.fill_between(
@@ -110,8 +148,7 @@ def fig1(result, path=None, title=None):
 
     _, vel = reference_along(result.scenario, t)
     for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
-        for i in paths:
-            ax.plot(t, v[:, i, dim], color=colors[i], lw=0.8)
+        _lines(ax, t, v[:, paths, dim], colors=colors)
         ax.plot(t, vel[:, dim], color="k", lw=2, ls="--", label="region velocity")
         ax.set_title(label)
         ax.set_xlabel("t [s]")
@@ -135,7 +172,6 @@ def fig1(result, path=None, title=None):
         else f"{result.metrics['status']} at t = {result.metrics['event_time']:.3f} s"
     )
     fig.suptitle(heading)
-    fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -155,20 +191,18 @@ def diagnostics(result, tau, path=None):
         ("beta_i", traj["beta"]),
         ("|tau_i|", np.linalg.norm(tau, axis=-1)),
     ]
-    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
+    fig, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True, gridspec_kw=_GRID)
     for ax, (label, values) in zip(axes.flat, series):
-        for i in show:
-            ax.plot(t, values[:, i], lw=0.8)
         positive = values[np.isfinite(values)]
         if positive.size and positive.min() > 0 and positive.max() / max(positive.min(), 1e-300) > 100:
             ax.set_yscale("log")
+        _lines(ax, t, values[:, show], colors=_default_colors(n)[show])
         ax.set_title(label)
         ax.set_xlabel("t [s]")
         _mark_event(ax, result)
     fig.suptitle(
         f"{result.scenario.name}: diagnostics" + (f" ({result.event.split(':')[0]})" if result.event else "")
     )
-    fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)

@@ -107,7 +107,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
     segments = min(_TARGET_SEGMENTS, total_blocks)
     blocks = -(-total_blocks // segments)
     carry = integrate.start(params, cfg=cfg)
-    rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.saved_row(carry))]
+    rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.first_row(params, carry, cfg=cfg))]
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
     while not bool(integrate.finished(cfg, carry)):
@@ -192,11 +192,17 @@ def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | N
     return text
 
 
+@functools.partial(jax.jit, static_argnames="kind")
+def _reference_along(ref, t, *, kind: str):
+    # Jitted: op by op, the nested jvps dispatched ~100 small programs (0.4 s per call).
+    return jax.vmap(lambda ti: regions.reference_state(kind, ref, ti)[:2])(t)
+
+
 def reference_along(scenario: Scenario, t) -> tuple[np.ndarray, np.ndarray]:
     """``x_0(t)`` and ``ẋ_0(t)`` at the times ``t [T]``, ``[T, 2]`` each (the package's own formula)."""
     ref = scenario.params(jnp.asarray(t).dtype).reference
     kind = scenario.data["region"]["reference"]["kind"]
-    x0, xd0, _ = jax.vmap(lambda ti: regions.reference_state(kind, ref, ti))(jnp.asarray(t))
+    x0, xd0 = _reference_along(ref, jnp.asarray(t), kind=kind)
     return np.asarray(x0), np.asarray(xd0)
 
 
@@ -306,8 +312,11 @@ def _controls_along(params: Params, t, states, *, cfg: Config):
 
 
 def control_inputs(result: Result) -> np.ndarray:
-    """``τ`` at every saved row of a result, ``[T, N, 2]`` (recomputed from the saved states)."""
+    """``τ`` at every saved row of a result, ``[T, N, 2]``: the saved ``tau`` rows, or for a
+    trajectory saved without them, recomputed from the saved states."""
     traj = result.trajectory
+    if "tau" in traj:
+        return np.asarray(traj["tau"])
     dtype = traj["x"].dtype
     params = result.scenario.params(dtype)
     states = State(**{k: jnp.asarray(traj[k]) for k in STATE_FIELDS})

@@ -264,3 +264,19 @@ def test_a_float32_run_follows_the_float64_run(paper_short):
         scale = np.max(np.abs(r64.trajectory[name])) + 1e-30
         gap = np.max(np.abs(r32.trajectory[name] - r64.trajectory[name])) / scale
         assert gap < 1e-5, (name, gap)
+
+
+def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_short):
+    """``tau`` carried in the rows (no recompute for the figures) equals the control that the
+    vector field gives at each saved state, recomputed afterwards in one batched pass."""
+    import dataclasses
+
+    from regionreach_jax.simulation import control_inputs
+
+    result = rr.simulate(paper_short)
+    without = dataclasses.replace(
+        result, trajectory={k: v for k, v in result.trajectory.items() if k != "tau"}
+    )
+    assert result.trajectory["tau"].shape == result.trajectory["x"].shape
+    np.testing.assert_allclose(control_inputs(without), result.trajectory["tau"], rtol=1e-12, atol=1e-12)
+    assert np.max(np.abs(result.trajectory["tau"])) > 1.0  # a real signal, not zeros
