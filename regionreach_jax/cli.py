@@ -166,6 +166,7 @@ BENCHMARKS = (
     "single_run",
     "integrators",
     "diffrax_comparison",
+    "cli_latency",
 )
 
 

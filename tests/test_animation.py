@@ -53,6 +53,17 @@ def test_the_cli_animates_a_folder_and_simulate_can_too(run_dir, tmp_path, capsy
         assert gif.n_frames == 3
     assert cli.main(["animate", str(tmp_path / "nowhere"), "--quiet"]) == 2
     assert "no trajectory.npz or scenario.toml" in capsys.readouterr().err
+    # The same run length as test_scenario's CLI run: the compiled program is reused.
+    run = tmp_path / "sim"
+    assert (
+        cli.main(
+            ["simulate", "--preset", "paper", "--t-final", "0.1", "--out", str(run), "--quiet", "--animate"]
+        )
+        == 0
+    )
+    assert "animation.gif" in capsys.readouterr().out
+    with Image.open(run / "animation.gif") as gif:
+        assert gif.n_frames == 11  # 0.1 s saved every 10 steps: 11 rows, all of them frames
 
 
 @pytest.mark.parametrize(
