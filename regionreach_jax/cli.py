@@ -146,10 +146,27 @@ def cmd_plot_sweep(args) -> int:
 
 
 def cmd_tune(args) -> int:
+    _use_all_cores(args)
     dtype = _enable_dtype(args.f32)
     from . import tune as tune_lib
 
     spec = tune_lib.load_tune(args.file)
+    if args.screen is not None or spec.population is not None:
+        from . import population
+
+        options = {"steps": args.steps, "dtype": dtype, "progress": not args.quiet}
+        screen = args.screen if args.screen is not None else (spec.population.screen or None)
+        if screen is not None:
+            result = population.screen_then_refine(spec, args.out, members=screen, **options)
+        else:
+            result = population.tune_population(spec, args.out, **options)
+        print("\n".join(population.summary_lines(result)))
+        print(
+            f"wrote {args.out}/: history.csv, population.csv, tuned.toml, final_metrics.json, "
+            "tune_summary.json, loss_curve.png, before_after.png, checkpoint.npz"
+            + (", screen/" if screen is not None else "")
+        )
+        return 0
     result = tune_lib.tune(spec, args.out, steps=args.steps, dtype=dtype, progress=not args.quiet)
     print("\n".join(tune_lib.summary_lines(result)))
     print(
@@ -264,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
     tu.add_argument("file", help="tune file (.toml)")
     tu.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
     tu.add_argument("--steps", type=int, help="optimiser steps (default: the file's optimizer.steps)")
+    tu.add_argument(
+        "--screen",
+        type=int,
+        metavar="N",
+        help="first a random sweep of N members over the parameters' ranges, then refine its top k",
+    )
     _add_run_options(tu)
     tu.set_defaults(func=cmd_tune)
     be = sub.add_parser("bench", help="run a benchmark of benchmarks/ (further options go to the script)")

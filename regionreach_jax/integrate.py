@@ -636,6 +636,13 @@ def rollout(cfg: Config, params: Params, *, save: bool = True):
     return carry, rows
 
 
+def freeze(carry: Carry, members: jax.Array) -> Carry:
+    """``carry`` with the ensemble ``members`` (a ``[*B]`` mask) marked stopped before they
+    start: their attempts are no-ops (sweep padding, tuner members that are done)."""
+    status = jnp.where(members, MAX_STEPS, carry.monitors.status).astype(carry.monitors.status.dtype)
+    return dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
+
+
 def max_attempts(cfg: Config) -> int:
     """Attempts :func:`solve` scans over: ``num_steps`` for RK4, ``max_steps`` adaptive."""
     return cfg.control.max_steps if cfg.adaptive else cfg.num_steps
@@ -650,10 +657,12 @@ def solve(
     checkpoint_every: int | None = 200,
     locate_events: bool = False,
     step_wrapper: Callable | None = None,
+    frozen: jax.Array | None = None,
 ) -> Carry:
     """The whole run as a bounded ``lax.scan`` of :func:`max_attempts` attempts (reverse-mode
     differentiable, for fixed and adaptive steps alike); attempts after the run finished
-    are skipped by ``lax.cond``.
+    are skipped by ``lax.cond``. ``frozen [*B]``: ensemble members that start stopped (their
+    results are meaningless; a batch whose members are all frozen skips every attempt).
 
     ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
     ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan).
@@ -661,6 +670,8 @@ def solve(
     """
     attempt = make_attempt(cfg, accumulate=accumulate, locate_events=locate_events, step_wrapper=step_wrapper)
     carry = init_carry(cfg, params, loss0)
+    if frozen is not None:
+        carry = freeze(carry, frozen)
     total = max_attempts(cfg)
 
     def body(c, _):

@@ -318,7 +318,8 @@ def loss_curve(history, path=None):
     steps = [row["step"] for row in history]
     fig, ax = plt.subplots(figsize=(8, 4.5))
     ax.semilogy(steps, [row["loss"] for row in history], color="k", lw=2, label="loss")
-    for term in ("violation", "velocity", "effort", "safety"):
+    names = ("violation", "velocity", "effort", "safety", "distance", "inside", "spacing", "matching")
+    for term in (name for name in names if name in history[0]):
         values = np.array([row[term] for row in history], float)
         if np.any(values > 0):
             ax.semilogy(steps, np.where(values > 0, values, np.nan), lw=1, label=term)

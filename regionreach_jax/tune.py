@@ -59,28 +59,51 @@ SCHEDULES = ("constant", "cosine", "exponential")
 TRANSFORMS = ("log", "linear")
 
 
+LOSS_KINDS = ("weighted", "claims")
+
+
 @dataclasses.dataclass(frozen=True)
 class LossSettings:
-    """Weights of the loss terms and their settings (all hashable: part of the compile key)."""
+    """The loss and its settings (all hashable: part of the compile key).
 
+    ``kind = "weighted"``: the weighted integrals of the module docstring (``violation``,
+    ``velocity``, ``effort``, ``safety`` are their weights). ``kind = "claims"``: one squared
+    hinge per Fig. 1 claim, each with a margin, 0 exactly when all four hold with margin
+    (:func:`claims_rates` and :func:`claims_final`)."""
+
+    kind: str = "weighted"
     violation: float = 1.0
     velocity: float = 1.0
     effort: float = 0.0
     safety: float = 1.0
-    window: float = 5.0  # seconds at the end over which the velocity mismatch is averaged
-    safety_width: float = 0.05  # length scale of the safety term, and of the soft-min
+    window: float = 5.0  # seconds at the end over which the velocity terms count
+    safety_width: float = 0.05  # length scale of the safety term, and of its soft-min
     cap: float = 100.0  # completed runs score below cap, stopped runs at least cap
+    # kind = "claims": the margins of the four hinges, and the soft-min's length scale.
+    margin_distance: float = 0.05  # min distance over the run >= r + margin_distance
+    margin_inside: float = 0.05  # every robot's final f_k <= -margin_inside
+    margin_spacing: float = 0.02  # every final pairwise distance >= R + margin_spacing
+    velocity_tolerance: float = 0.08  # |v_i - dx0/dt| <= this over the last `window` s
+    softmin_width: float = 0.005
 
     def __post_init__(self):
-        for name in ("violation", "velocity", "effort", "safety"):
+        if self.kind not in LOSS_KINDS:
+            raise ValueError(f"loss.kind: {self.kind!r} is not one of {LOSS_KINDS}")
+        for name in ("violation", "velocity", "effort", "safety", *CLAIM_MARGINS):
             if not getattr(self, name) >= 0:
-                raise ValueError(f"loss.{name}: a weight must be >= 0, got {getattr(self, name)}")
-        for name in ("window", "safety_width", "cap"):
+                raise ValueError(f"loss.{name}: must be >= 0, got {getattr(self, name)}")
+        for name in ("window", "safety_width", "cap", "velocity_tolerance", "softmin_width"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loss.{name}: must be > 0, got {getattr(self, name)}")
 
+    @property
+    def terms(self) -> tuple[str, ...]:
+        return CLAIM_TERMS if self.kind == "claims" else TERMS
+
 
 TERMS = ("violation", "velocity", "effort", "safety")
+CLAIM_TERMS = ("distance", "inside", "spacing", "matching")
+CLAIM_MARGINS = ("margin_distance", "margin_inside", "margin_spacing")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,6 +113,18 @@ class Parameter:
     key: str
     transform: str = "log"
     bounds: tuple[float, float] | None = None
+    range: tuple[float, float] | None = None  # where multi-start draws come from
+
+    def draw_range(self) -> tuple[float, float]:
+        """The range of multi-start draws: ``range``, else ``bounds`` (log-uniform for
+        ``log``, uniform for ``linear``)."""
+        span = self.range or self.bounds
+        if span is None:
+            raise ValueError(
+                f"parameters.{self.key}: a population needs a range to draw from "
+                "(range = [lo, hi] or bounds = [lo, hi])"
+            )
+        return span
 
     def to_unconstrained(self, value):
         value = np.asarray(value, float)
@@ -148,41 +183,138 @@ def set_value(params: Params, key: str, value) -> Params:
 
 
 def _nonfinite_safe(step):
-    """``step(*args)`` whose backward pass is zero where its output is non-finite, so a
-    diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients."""
+    """``step(t, ...)`` whose backward pass is zero where its output is non-finite, so a
+    diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients. For a
+    member-minor ensemble (``t [*B]``) the test is per member: one member's blow-up leaves
+    the others' gradients alone."""
 
     @jax.custom_vjp
     def safe(*args):
         return step(*args)
 
+    def per_member(leaf, batch):
+        nb = len(batch)
+        if nb and leaf.shape[leaf.ndim - nb :] == batch:
+            return jnp.all(jnp.isfinite(leaf), axis=tuple(range(leaf.ndim - nb)))
+        return jnp.all(jnp.isfinite(leaf))
+
     def fwd(*args):
         out, vjp = jax.vjp(step, *args)
-        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(leaf)) for leaf in jax.tree.leaves(out)]))
+        batch = jnp.shape(args[0])
+        finite = functools.reduce(
+            jnp.logical_and, [per_member(leaf, batch) for leaf in jax.tree.leaves(out)], jnp.ones(batch, bool)
+        )
         return out, (vjp, finite)
 
     def bwd(res, cotangent):
         vjp, finite = res
         grads = vjp(cotangent)
-        return jax.tree.map(
-            lambda g: g if g.dtype == jax.dtypes.float0 else jnp.where(finite, g, jnp.zeros_like(g)), grads
-        )
+        nb = finite.ndim
+
+        def mask(g):
+            if g.dtype == jax.dtypes.float0:
+                return g
+            ok = finite if nb and g.shape[g.ndim - nb :] == finite.shape else jnp.all(finite)
+            return jnp.where(ok, g, jnp.zeros_like(g))
+
+        return jax.tree.map(mask, grads)
 
     safe.defvjp(fwd, bwd)
     return safe
 
 
-def soft_min_distance(x, width):
-    """Smooth lower bound-ish of the smallest pairwise distance: ``-w log Σ_{i<j} exp(-d_ij / w)``."""
-    n = x.shape[0]
-    i, j = np.triu_indices(n, k=1)
+def _robot_sum(values, num_batch: int):
+    """Sum over every axis but the trailing ensemble axes ``*B``."""
+    return jnp.sum(values, axis=tuple(range(values.ndim - num_batch)))
+
+
+def _pair_distances(x):
+    """``[P, *B]`` distances of the pairs ``i < j`` of ``x [N, 2, *B]``."""
+    i, j = np.triu_indices(x.shape[0], k=1)
     d2 = jnp.sum((x[i] - x[j]) ** 2, axis=1)
-    d = jnp.sqrt(jnp.maximum(d2, 1e-30))
-    return -width * jax.nn.logsumexp(-d / width)
+    return jnp.sqrt(jnp.maximum(d2, 1e-30))
 
 
-def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None = 200, safe_backward=True):
-    """``loss(params) -> (loss, terms)`` for one run (``terms``: each weighted term, ``L``,
-    ``completed`` and ``t_stop``).
+def soft_min_distance(x, width):
+    """A smooth lower bound of the smallest pairwise distance, ``[*B]``:
+    ``-w log Σ_{i<j} exp(-d_ij / w)`` (at most ``w log(pairs)`` below the minimum)."""
+    return -width * jax.nn.logsumexp(-_pair_distances(x) / width, axis=0)
+
+
+def _weighted_rates(cfg: Config, settings: LossSettings, window: float, t_final: float):
+    def rates(t, state, aux, params):
+        nb = integrate.batch_shape(params).__len__()
+        x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
+        unit_l = dataclasses.replace(params.region, l=jnp.ones_like(params.region.l))
+        in_window = jnp.where(t >= t_final - window - 0.5 * cfg.dt, 1.0 / window, 0.0)
+        return {
+            "violation": _robot_sum(regions.potential(cfg.shapes, unit_l, state.x, x0), nb),
+            "velocity": in_window * _robot_sum((state.v - xd0) ** 2, nb),
+            "effort": _robot_sum(aux.tau**2, nb),
+            "safety": jnp.exp(
+                (params.r - soft_min_distance(state.x, settings.safety_width)) / settings.safety_width
+            ),
+        }
+
+    return rates
+
+
+def claims_rates(cfg: Config, settings: LossSettings, window: float, t_final: float):
+    """Running integrals of the claims loss: ``near`` = ``(1/dt) ∫ exp((r - d_soft)/w) dt``
+    (its log gives a soft-min over the run that is a lower bound of the stepwise minimum:
+    a sum over steps exceeds its largest term), and ``matching`` = ``(1/T_w) ∫_{window}
+    Σ_i max(0, |v_i - ẋ_0| - v_tol)² / v_tol² dt``."""
+    w, tol = settings.softmin_width, settings.velocity_tolerance
+
+    def rates(t, state, aux, params):
+        nb = len(integrate.batch_shape(params))
+        _, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
+        in_window = jnp.where(t >= t_final - window - 0.5 * cfg.dt, 1.0 / window, 0.0)
+        speed_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=1) + 1e-30)  # [N, *B]
+        excess = jnp.maximum(0.0, speed_error - tol) / tol
+        return {
+            "near": jnp.exp((params.r - soft_min_distance(state.x, w)) / w) / cfg.dt,
+            "matching": in_window * _robot_sum(excess**2, nb),
+        }
+
+    return rates
+
+
+def claims_terms(cfg: Config, settings: LossSettings, params: Params, carry: integrate.Carry) -> dict:
+    """The four squared hinges of ``kind = "claims"`` from a finished rollout, ``[*B]`` each:
+
+    - ``distance``: ``max(0, 1 - d_min / (r + m_d))²``, ``d_min = r - w log(near)``, the run's soft-min;
+    - ``inside``: ``Σ_i Σ_k max(0, f_k(x_i) + m_f)²`` at the final state (true region);
+    - ``spacing``: ``Σ_{i<j} max(0, 1 - d_ij / (R + m_R))²`` at the final state;
+    - ``matching``: the velocity integral of :func:`claims_rates`.
+
+    Each is 0 exactly when its claim holds with its margin (``matching`` even over the whole
+    window, not only at the end)."""
+    nb = len(integrate.batch_shape(params))
+    state, w = carry.state, settings.softmin_width
+    x0, _, _ = regions.reference_state(cfg.reference, params.reference, carry.clock.t)
+    d_min = params.r - w * jnp.log(carry.loss["near"] + 1e-300)
+    f = regions.constraint_values(cfg.shapes, params.region, state.x, x0)  # [K, N, *B]
+    spacing = jnp.maximum(0.0, 1.0 - _pair_distances(state.x) / (params.R + settings.margin_spacing))
+    return {
+        "distance": jnp.maximum(0.0, 1.0 - d_min / (params.r + settings.margin_distance)) ** 2,
+        "inside": _robot_sum(jnp.maximum(0.0, f + settings.margin_inside) ** 2, nb),
+        "spacing": _robot_sum(spacing**2, nb),
+        "matching": carry.loss["matching"],
+        "soft_min_distance": d_min,
+    }
+
+
+def make_loss(
+    cfg: Config,
+    settings: LossSettings,
+    checkpoint_every: int | None = 200,
+    safe_backward=True,
+):
+    """``loss(params, frozen=None) -> (loss, terms)`` for one run, or ``[*B]`` values for a
+    member-minor ensemble (every term is per member; ``frozen [*B]`` members start stopped
+    and cost nothing in a block whose members are all frozen). ``terms``: each weighted term,
+    ``L``, ``completed`` and ``t_stop``.
 
     The rollout is :func:`regionreach_jax.integrate.solve`, the time-stepping core that
     ``simulate`` and the sweeps run, with the loss terms as its accumulator; the guards
@@ -198,42 +330,38 @@ def make_loss(cfg: Config, settings: LossSettings, checkpoint_every: int | None 
         )
     t_final = cfg.num_steps * cfg.dt
     window = min(settings.window, t_final)
+    claims = settings.kind == "claims"
+    rates = (claims_rates if claims else _weighted_rates)(cfg, settings, window, t_final)
+    integrals = ("near", "matching") if claims else TERMS
 
-    def rates(t, state, aux, params):
-        x0, xd0, _ = regions.reference_state(cfg.reference, params.reference, t)
-        unit_l = dataclasses.replace(params.region, l=jnp.ones_like(params.region.l))
-        return {
-            "violation": jnp.sum(regions.potential(cfg.shapes, unit_l, state.x, x0)),
-            "velocity": jnp.where(t >= t_final - window - 0.5 * cfg.dt, 1.0 / window, 0.0)
-            * jnp.sum((state.v - xd0) ** 2),
-            "effort": jnp.sum(aux.tau**2),
-            "safety": jnp.exp(
-                (params.r - soft_min_distance(state.x, settings.safety_width)) / settings.safety_width
-            ),
-        }
-
-    def rollout(params) -> integrate.Carry:
-        zero = jnp.zeros((), params.gamma.dtype)
+    def rollout(params, frozen=None) -> integrate.Carry:
+        zero = jnp.zeros(integrate.batch_shape(params), params.gamma.dtype)
         return integrate.solve(
             cfg,
             params,
             accumulate=rates,
-            loss0={name: zero for name in TERMS},
+            loss0={name: zero for name in integrals},
             checkpoint_every=checkpoint_every,
             step_wrapper=_nonfinite_safe if safe_backward else None,
+            frozen=frozen,
         )
 
-    def loss(params):
-        carry = rollout(params)
+    def loss(params, frozen=None):
+        carry = rollout(params, frozen)
         completed = (carry.monitors.status == integrate.RUNNING) & integrate.finished(cfg, carry)
-        weights = {name: getattr(settings, name) for name in TERMS}
-        terms = {name: weights[name] * carry.loss[name] for name in TERMS}
+        if claims:
+            hinges = claims_terms(cfg, settings, params, carry)
+            terms = {name: hinges[name] for name in CLAIM_TERMS}
+            extra = {"soft_min_distance": hinges["soft_min_distance"]}
+        else:
+            terms = {name: getattr(settings, name) * carry.loss[name] for name in TERMS}
+            extra = {}
         total = sum(terms.values())
         squashed = total / (1.0 + total / settings.cap)
         t_stop = carry.clock.t
         stopped = settings.cap * (2.0 - t_stop / t_final) + squashed
         value = jnp.where(completed, squashed, stopped)
-        return value, terms | {"L": total, "completed": completed, "t_stop": t_stop}
+        return value, terms | extra | {"L": total, "completed": completed, "t_stop": t_stop}
 
     loss.rollout = rollout  # the final carry (for checks against simulate)
     return loss
@@ -262,6 +390,9 @@ class TuneSpec:
     v_scale: float = 0.1
     seed: int = 0
     source: str = ""
+    population: Population | None = None
+    sweep_base: dict = dataclasses.field(default_factory=dict)  # base + overrides, for --screen
+    base_dir: str | None = None
 
     def start_values(self) -> dict:
         values = {}
@@ -273,7 +404,62 @@ class TuneSpec:
         return values
 
 
-_SPEC_KEYS = {"base", "overrides", "parameters", "loss", "optimizer", "robust", "options"}
+_SPEC_KEYS = {"base", "overrides", "parameters", "loss", "optimizer", "robust", "options", "population"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Population:
+    """Batched multi-start settings (``[population]``): ``size`` draws within the parameters'
+    ranges (member 0 is the file's own start), or the ``top`` members of a finished sweep's
+    ``init_from`` table ranked by ``rank_by``; ``stop_when_met``: stop once this many
+    members meet all four claims (0: run every step)."""
+
+    size: int = 0
+    seed: int = 0
+    init_from: str | None = None
+    top: int = 8
+    rank_by: str = "claims"
+    stop_when_met: int = 0
+    block_size: int = 8
+    screen: int = 0  # > 0: first a random sweep of this many members, then refine its top
+
+
+def _parse_population(table: dict, base_dir) -> Population | None:
+    if not table:
+        return None
+    _known(table, {f.name for f in dataclasses.fields(Population)}, "population")
+    size = table.get("size", 0)
+    init_from = table.get("init_from")
+    screening = table.get("screen", 0)
+    if (
+        init_from is None
+        and not screening
+        and (not isinstance(size, int) or isinstance(size, bool) or size < 1)
+    ):
+        raise ValueError(f"population.size: expected an integer >= 1, got {size!r}")
+    if init_from is not None:
+        if not isinstance(init_from, str):
+            raise ValueError(f"population.init_from: expected a path to a results.csv, got {init_from!r}")
+        path = pathlib.Path(init_from)
+        path = path if path.is_absolute() else (base_dir or pathlib.Path.cwd()) / path
+        if path.is_dir():
+            path = path / "results.csv"
+        if not path.exists():
+            raise ValueError(f"population.init_from: {init_from!r} has no results.csv (run the sweep first)")
+        init_from = str(path)
+    numbers = {}
+    for name in ("seed", "top", "stop_when_met", "block_size", "screen"):
+        value = table.get(name, getattr(Population, name))
+        least = 0 if name in ("seed", "stop_when_met", "screen") else 1
+        if not isinstance(value, int) or isinstance(value, bool) or value < least:
+            raise ValueError(f"population.{name}: expected an integer >= {least}, got {value!r}")
+        numbers[name] = value
+    rank_by = table.get("rank_by", "claims")
+    if not isinstance(rank_by, str):
+        raise ValueError(f"population.rank_by: expected 'claims' or a results.csv column, got {rank_by!r}")
+    if sum(bool(x) for x in (init_from, numbers["screen"], size)) > 1:
+        raise ValueError("population: give one of size (draws), init_from (a sweep's results) or screen")
+    return Population(size=size if init_from is None else 0, init_from=init_from, rank_by=rank_by, **numbers)
 
 
 def _require_table(data, key):
@@ -317,7 +503,7 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
             )
         if not isinstance(opts, dict):
             raise ValueError(f"parameters.{key}: expected a table such as {{ transform = 'log' }}")
-        _known(opts, {"transform", "bounds"}, f"parameters.{key}")
+        _known(opts, {"transform", "bounds", "range"}, f"parameters.{key}")
         transform = opts.get("transform", "log")
         if transform not in TRANSFORMS:
             raise ValueError(f"parameters.{key}.transform: {transform!r} is not one of {TRANSFORMS}")
@@ -335,12 +521,29 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
                     f"parameters.{key}.bounds: need lo < hi (and lo > 0 for 'log'), got {bounds}"
                 )
             bounds = (lo, hi)
-        parameters.append(Parameter(key, transform, bounds))
+        span = opts.get("range")
+        if span is not None:
+            if not (
+                isinstance(span, list) and len(span) == 2 and all(isinstance(b, (int, float)) for b in span)
+            ):
+                raise ValueError(f"parameters.{key}.range: expected [lo, hi], got {span!r}")
+            lo, hi = map(float, span)
+            inside = bounds is None or (bounds[0] < lo and hi < bounds[1])
+            if not lo < hi or (transform == "log" and lo <= 0) or not inside:
+                raise ValueError(
+                    f"parameters.{key}.range: need lo < hi (lo > 0 for 'log', strictly inside any "
+                    f"bounds), got {span}"
+                )
+            span = (lo, hi)
+        parameters.append(Parameter(key, transform, bounds, span))
     spec_params = tuple(parameters)
 
     loss_table = _require_table(data, "loss")
     _known(loss_table, {f.name for f in dataclasses.fields(LossSettings)}, "loss")
-    loss = LossSettings(**{k: float(v) for k, v in loss_table.items()})
+    for key, value in loss_table.items():
+        if key != "kind" and not (isinstance(value, (int, float)) and not isinstance(value, bool)):
+            raise ValueError(f"loss.{key}: expected a number, got {value!r}")
+    loss = LossSettings(**{k: v if k == "kind" else float(v) for k, v in loss_table.items()})
 
     opt = _require_table(data, "optimizer")
     _known(opt, {"name", "learning_rate", "schedule", "clip_norm", "steps"}, "optimizer")
@@ -374,7 +577,14 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
         v_scale=_positive_number(robust.get("v_scale", 0.1), "robust.v_scale", nonnegative=True),
         seed=int(robust.get("seed", 0)),
         source=source,
+        population=_parse_population(_require_table(data, "population"), base_dir),
+        sweep_base={k: data[k] for k in ("base", "overrides") if k in data},
+        base_dir=str(base_dir) if base_dir is not None else None,
     )
+    if spec.population is not None and spec.perturbations:
+        raise ValueError(
+            "population: a batched tune runs the base initial conditions (drop robust.perturbations)"
+        )
     for p in spec.parameters:  # start values must be valid in their coordinates
         p.to_unconstrained(spec.start_values()[p.key])
     return spec
@@ -494,7 +704,7 @@ def _values(spec: TuneSpec, u) -> dict:
 
 def _history_row(step, value, terms, values, grad_norm, lr_scale, rejected) -> dict:
     row = {"step": step, "loss": float(value)}
-    row |= {name: float(terms[name]) for name in (*TERMS, "L", "t_stop")}
+    row |= {name: float(terms[name]) for name in terms if name != "completed"}
     row["completed"] = bool(terms["completed"] >= 0.5)
     for key, v in values.items():
         if isinstance(v, list):

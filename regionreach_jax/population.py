@@ -1,0 +1,675 @@
+"""Batched multi-start tuning: a population of gain settings descends together.
+
+Every member's loss and gradient come from one member-minor ensemble rollout, the sweeps'
+layout: members split over the local devices (``shard_map``), stepped ``block_size`` at a
+time (``lax.map`` over blocks), through :func:`tune.make_loss`, i.e. the same
+``integrate.solve`` core that ``simulate`` runs. The gradient of the sum of the members'
+losses is every member's own gradient (members do not interact). Each member has its own
+optax state (``vmap`` over the member axis), non-finite guard and step halving; a member that
+meets all claims with margin (loss 0) is frozen, and a block whose members are all frozen
+skips its rollout.
+
+Unconstrained values ``U`` are a dict by tuned key whose arrays carry the member axis last
+(``gains.K``: ``[2, P]``), like every float leaf of a member-minor ``Params``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import functools
+import hashlib
+import json
+import math
+import pathlib
+import tempfile
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import metrics
+from . import sweep as sweep_lib
+from .controller import Config, Params
+from .simulation import fig1_claims
+from .tune import Parameter, Population, TuneSpec, _with_values, make_loss, make_optimizer, tuned_scenario
+
+# ----------------------------------------------------------------------------- entries
+
+
+def entries(spec: TuneSpec) -> list[tuple[str, Parameter, int | None]]:
+    """``(column, parameter, index)`` of every scalar a population varies: ``gains.K`` with
+    two entries gives ``gains.K[0]`` and ``gains.K[1]`` (the sweeps' column names)."""
+    out = []
+    for parameter, value in zip(spec.parameters, spec.start_values().values()):
+        if isinstance(value, list):
+            out += [(f"{parameter.key}[{i}]", parameter, i) for i in range(len(value))]
+        else:
+            out.append((parameter.key, parameter, None))
+    return out
+
+
+def _assemble(spec: TuneSpec, columns: dict[str, np.ndarray]) -> dict:
+    """Values by tuned key (member axis last) from values by entry column ``[P]``."""
+    out = {}
+    for parameter, value in zip(spec.parameters, spec.start_values().values()):
+        if isinstance(value, list):
+            out[parameter.key] = np.stack([columns[f"{parameter.key}[{i}]"] for i in range(len(value))])
+        else:
+            out[parameter.key] = np.asarray(columns[parameter.key])
+    return out
+
+
+def to_unconstrained(spec: TuneSpec, values: dict, dtype) -> dict:
+    by_key = {p.key: p for p in spec.parameters}
+    return {k: jnp.asarray(by_key[k].to_unconstrained(v), dtype) for k, v in values.items()}
+
+
+def to_values(spec: TuneSpec, u: dict) -> dict:
+    by_key = {p.key: p for p in spec.parameters}
+    return {k: np.asarray(by_key[k].to_value(jnp.asarray(v))) for k, v in u.items()}
+
+
+def member_values(values: dict, m: int) -> dict:
+    """One member's scenario values (lists for vector keys)."""
+    return {k: (v[..., m].tolist() if v.ndim > 1 else float(v[m])) for k, v in values.items()}
+
+
+def draw(spec: TuneSpec, size: int, seed: int) -> dict:
+    """``size`` starting values: member 0 is the file's start, the rest are drawn within
+    each entry's range (log-uniform for ``log`` parameters, uniform for ``linear``)."""
+    rng = np.random.default_rng(seed)
+    start = spec.start_values()
+    columns = {}
+    for column, parameter, index in entries(spec):
+        lo, hi = parameter.draw_range()
+        drawn = (
+            np.exp(rng.uniform(np.log(lo), np.log(hi), size))
+            if parameter.transform == "log"
+            else rng.uniform(lo, hi, size)
+        )
+        value = start[parameter.key]
+        drawn[0] = value[index] if index is not None else value
+        columns[column] = drawn
+    return _assemble(spec, columns)
+
+
+# ----------------------------------------------------------------------------- ranking
+
+
+def claims_score(row: dict, r: float, R: float, tolerance: float) -> float:
+    """A claims score from a results row's metrics (0: all four claims hold; a stopped or
+    malformed member: inf), to rank sweep members for refinement: the squared relative
+    shortfall of each claim, summed."""
+    try:
+        if row["status"] != "completed":
+            return math.inf
+        shortfalls = (
+            1.0 - float(row["min_distance"]) / r,
+            float(row["final_max_violation"]),
+            1.0 - float(row["final_min_distance"]) / R,
+            float(row["final_max_velocity_error"]) / tolerance - 1.0,
+        )
+    except (KeyError, TypeError, ValueError):
+        return math.inf
+    return float(sum(max(0.0, s) ** 2 for s in shortfalls))
+
+
+def _rank_key(row: dict, rank_by: str, r: float, R: float, tolerance: float):
+    if rank_by == "claims":
+        return (claims_score(row, r, R, tolerance), _number(row.get("final_max_velocity_error")))
+    return (_number(row.get(rank_by)),)
+
+
+def _number(value) -> float:
+    try:
+        value = float(value)
+    except (TypeError, ValueError):
+        return math.inf
+    return value if math.isfinite(value) else math.inf
+
+
+def from_results(spec: TuneSpec, path, top: int, rank_by: str = "claims") -> dict:
+    """The ``top`` members of a finished sweep's ``results.csv``, ranked by ``rank_by``
+    (``claims``: :func:`claims_score`, ties by velocity error; or any metric column,
+    ascending), as starting values."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        path = path / "results.csv"
+    if not path.exists():
+        raise ValueError(f"population.init_from: {path} does not exist (run the sweep first)")
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    columns = [column for column, _, _ in entries(spec)]
+    if not rows:
+        raise ValueError(f"population.init_from: {path} has no rows")
+    missing = [c for c in columns if c not in rows[0]]
+    if missing:
+        axes = [k for k in rows[0] if "." in k and not k.startswith("rk4")]
+        raise ValueError(
+            f"population.init_from: the sweep's axes {axes} are not the tune parameters' entries "
+            f"{columns} (missing {missing})"
+        )
+    if rank_by != "claims" and rank_by not in rows[0]:
+        raise ValueError(f"population.rank_by: {rank_by!r} is neither 'claims' nor a column of {path.name}")
+    if top > len(rows):
+        raise ValueError(f"population.top: {top} is more than the {len(rows)} rows of {path}")
+    data = spec.base.data
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    ranked = sorted(rows, key=lambda row: _rank_key(row, rank_by, r, R, 0.1))[:top]
+    return _assemble(spec, {c: np.array([float(row[c]) for row in ranked]) for c in columns})
+
+
+# ----------------------------------------------------------------------------- the engine
+
+
+def broadcast_members(params: Params, size: int) -> Params:
+    """A single run's ``Params`` repeated into a member-minor ensemble of ``size``."""
+    return jax.tree.map(
+        lambda leaf: (
+            leaf
+            if jnp.issubdtype(leaf.dtype, jnp.integer)
+            else jnp.broadcast_to(leaf[..., None], leaf.shape + (size,))
+        ),
+        params,
+    )
+
+
+def _member_spec(leaf):
+    return sweep_lib._member_spec(leaf, False)
+
+
+@functools.partial(
+    jax.jit,
+    static_argnames=("cfg", "settings", "checkpoint_every", "parameters", "block_size", "mesh", "gradient"),
+)
+def _population_loss(
+    u,
+    base: Params,
+    frozen,
+    *,
+    cfg: Config,
+    settings,
+    checkpoint_every,
+    parameters,
+    block_size,
+    mesh,
+    gradient,
+):
+    loss = make_loss(cfg, settings, checkpoint_every)
+
+    def block(args):
+        u_b, base_b, frozen_b = args
+
+        def total(u_b):
+            values, terms = loss(_with_values(base_b, u_b, parameters), frozen_b)
+            return jnp.sum(jnp.where(frozen_b, 0.0, values)), (values, terms)
+
+        if gradient:
+            (_, (values, terms)), grads = jax.value_and_grad(total, has_aux=True)(u_b)
+        else:
+            _, (values, terms) = total(u_b)
+            grads = jax.tree.map(jnp.zeros_like, u_b)
+        return values, terms, grads
+
+    def local(u, base, frozen):
+        size = frozen.shape[-1]
+        count = size // block_size
+
+        def split(leaf):  # [..., size] -> [count, ..., block_size]
+            return jnp.moveaxis(leaf.reshape(leaf.shape[:-1] + (count, block_size)), -2, 0)
+
+        def merge(leaf):
+            return jnp.moveaxis(leaf, 0, -2).reshape(leaf.shape[1:-1] + (size,))
+
+        def for_blocks(leaf):
+            return (
+                split(leaf)
+                if sweep_lib._is_member_leaf(leaf)
+                else jnp.broadcast_to(leaf, (count,) + leaf.shape)
+            )
+
+        out = jax.lax.map(block, (jax.tree.map(split, u), jax.tree.map(for_blocks, base), split(frozen)))
+        return jax.tree.map(merge, out)
+
+    specs = (
+        jax.tree.map(_member_spec, u),
+        jax.tree.map(_member_spec, base),
+        _member_spec(frozen),
+    )
+    members = jax.sharding.PartitionSpec("members")  # values and every term: [P]
+    out_specs = (members, members, jax.tree.map(_member_spec, u))
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=out_specs, check_vma=False)(
+        u, base, frozen
+    )
+
+
+class Engine:
+    """Losses (and gradients) of a population of ``size`` members in one compiled program.
+
+    ``engine(u, frozen, gradient=True) -> (values [P], terms {[P]}, grads like u)``; the
+    population is padded to fill the devices and member blocks (padding starts frozen)."""
+
+    def __init__(self, spec: TuneSpec, size: int, dtype, *, t_final: float | None = None):
+        scenario = spec.base if t_final is None else spec.base.replace(t_final=t_final)
+        self.cfg = scenario.config()
+        devices = jax.local_devices()[:size]
+        per_device = -(-size // len(devices))
+        block = spec.population.block_size if spec.population else 8
+        self.block_size = min(block, per_device)
+        per_device = -(-per_device // self.block_size) * self.block_size
+        self.size, self.padded = size, per_device * len(devices)
+        self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+        self.base = broadcast_members(scenario.params(dtype), self.padded)
+        self.spec = spec
+        self.dtype = dtype
+
+    def _pad(self, leaf):
+        extra = self.padded - leaf.shape[-1]
+        return jnp.concatenate([leaf, jnp.repeat(leaf[..., -1:], extra, axis=-1)], axis=-1) if extra else leaf
+
+    def __call__(self, u: dict, frozen=None, *, gradient: bool = True):
+        frozen = np.zeros(self.size, bool) if frozen is None else np.asarray(frozen, bool)
+        padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.size, bool)])
+        values, terms, grads = _population_loss(
+            jax.tree.map(self._pad, u),
+            self.base,
+            padded_frozen,
+            cfg=self.cfg,
+            settings=self.spec.loss,
+            checkpoint_every=self.spec.checkpoint_every,
+            parameters=self.spec.parameters,
+            block_size=self.block_size,
+            mesh=self.mesh,
+            gradient=gradient,
+        )
+        keep = lambda leaf: np.asarray(leaf)[..., : self.size]  # noqa: E731
+        return keep(values), jax.tree.map(keep, terms), jax.tree.map(keep, grads)
+
+
+# ----------------------------------------------------------------------------- claims of members
+
+
+def evaluate(spec: TuneSpec, values: dict, dtype, *, t_final: float | None = None) -> list[dict]:
+    """Each member's metrics and Fig. 1 claims, from one batched forward run of the sweep
+    engine (``sweep.run_members``); ``t_final`` overrides the horizon (the 30 s check)."""
+    scenario = spec.base if t_final is None else spec.base.replace(t_final=t_final)
+    size = next(iter(values.values())).shape[-1]
+    members = [scenario.replace(**member_values(values, m)) for m in range(size)]
+    params = sweep_lib.stack_members([m.params(dtype) for m in members])
+    batched = sweep_lib.run_members(scenario.config(), params)
+    out = []
+    for m in range(size):
+        row = metrics.to_python(
+            {k: v[..., m] for k, v in batched.items()}, dt=metrics.fixed_dt(scenario.config())
+        )
+        claims = fig1_claims(scenario, row)
+        out.append({"metrics": row, "claims": [c.held for c in claims], "met": all(c.held for c in claims)})
+    return out
+
+
+# ----------------------------------------------------------------------------- the loop
+
+
+def fingerprint(spec: TuneSpec, starts: dict) -> str:
+    """What a checkpoint must match to be resumed: the tune file, the resolved base
+    scenario and the starting population."""
+    digest = hashlib.sha256()
+    digest.update((spec.source or "").encode())
+    digest.update(spec.base.to_toml().encode())
+    for key in sorted(starts):
+        digest.update(key.encode())
+        digest.update(np.ascontiguousarray(np.asarray(starts[key], np.float64)).tobytes())
+    return digest.hexdigest()[:16]
+
+
+@dataclasses.dataclass
+class PopulationResult:
+    """What :func:`tune_population` returns."""
+
+    history: list[dict]
+    start: dict  # values by key, member axis last
+    final: dict
+    losses: np.ndarray
+    best: int
+    claims: list[dict] | None = None
+    tuned_scenario: object = None
+    summary: dict | None = None
+
+
+def _row(step, member, value, terms, values, grad_norm, lr_scale, rejected, frozen) -> dict:
+    row = {"step": step, "member": member, "loss": float(value)}
+    row |= {name: float(v[member]) for name, v in terms.items() if name != "completed"}
+    row["completed"] = bool(terms["completed"][member] >= 0.5)
+    for key, v in member_values(values, member).items():
+        if isinstance(v, list):
+            row |= {f"{key}[{i}]": x for i, x in enumerate(v)}
+        else:
+            row[key] = v
+    row |= {"grad_norm": float(grad_norm), "lr_scale": float(lr_scale), "rejected": int(rejected)}
+    row["frozen"] = bool(frozen)
+    return row
+
+
+def _member_norms(grads: dict) -> np.ndarray:
+    return np.sqrt(sum(np.sum(np.asarray(g) ** 2, axis=tuple(range(np.ndim(g) - 1))) for g in grads.values()))
+
+
+def _finite_members(values, grads) -> np.ndarray:
+    ok = np.isfinite(values)
+    for g in grads.values():
+        ok &= np.all(np.isfinite(np.asarray(g)), axis=tuple(range(np.ndim(g) - 1)))
+    return ok
+
+
+def tune_population(
+    spec: TuneSpec,
+    out_dir=None,
+    *,
+    starts: dict | None = None,
+    steps: int | None = None,
+    dtype=None,
+    progress: bool = False,
+    max_steps: int | None = None,
+    finish: bool = True,
+    budget_s: float | None = None,
+) -> PopulationResult:
+    """Descend every member of a population at once (see the module docstring).
+
+    ``starts``: starting values (member axis last); default from ``spec.population``
+    (``size`` draws, or ``init_from``). With ``out_dir`` the state is saved after every
+    step (``checkpoint.npz`` with the fingerprint of the tune file, the base scenario and the
+    starts; ``history.csv``) and a rerun resumes to the identical history; a checkpoint of
+    another tune is refused. ``max_steps`` stops after that many new steps (to test
+    resumption); ``budget_s`` stops once that much wall time has passed (benchmarks).
+    At the end (``finish``): ``population.csv``, ``tuned.toml`` (the best member),
+    ``tune_summary.json``, ``final_metrics.json``, ``loss_curve.png``, ``before_after.png``.
+    """
+    import time
+
+    clock0 = time.perf_counter()
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    steps = steps or spec.steps
+    population = spec.population
+    if starts is None:
+        if population is None:
+            raise ValueError("population: the tune file has no [population] table")
+        if population.screen:
+            raise ValueError("population.screen: run screen_then_refine (regionreach tune does)")
+        starts = (
+            from_results(spec, population.init_from, population.top, population.rank_by)
+            if population.init_from
+            else draw(spec, population.size, population.seed)
+        )
+    size = next(iter(starts.values())).shape[-1]
+    u = to_unconstrained(spec, starts, dtype)
+    engine = Engine(spec, size, dtype)
+    optimizer = make_optimizer(spec)
+    init = jax.vmap(optimizer.init, in_axes=-1, out_axes=-1)
+    update = jax.jit(jax.vmap(optimizer.update, in_axes=-1, out_axes=-1))
+    opt_state = init(u)
+    step, lr_scale, frozen = 0, np.ones(size), np.zeros(size, bool)
+    history: list[dict] = []
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    stamp = fingerprint(spec, starts)
+    checkpoint = None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        checkpoint = out / "checkpoint.npz"
+        if checkpoint.exists():
+            step, u, opt_state, lr_scale, frozen = _load(checkpoint, stamp, (u, opt_state))
+            history = [row for row in _read_history(out / "history.csv") if row["step"] <= step]
+        (out / "tune.toml").write_text(spec.source or "")
+        (out / "base_scenario.toml").write_text(spec.base.to_toml())
+    stop_when_met = population.stop_when_met if population else 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=steps, initial=step, desc=f"tune {size} members", unit="step")
+    values, terms, grads = engine(u, frozen)
+    if not np.all(_finite_members(values, grads) | frozen):
+        bad = np.flatnonzero(~_finite_members(values, grads))
+        raise FloatingPointError(
+            f"members {bad.tolist()}: the starting point gives a non-finite loss or gradient"
+        )
+    if not history:
+        history += _rows(0, values, terms, to_values(spec, u), grads, lr_scale, np.zeros(size), frozen)
+    new_steps = 0
+    while step < steps:
+        frozen = frozen | (values <= 0.0)  # loss 0: every claim holds with margin
+        if stop_when_met and int(np.sum(values <= 0.0)) >= stop_when_met:
+            break
+        if budget_s is not None and time.perf_counter() - clock0 > budget_s:
+            break
+        if max_steps is not None and new_steps >= max_steps:
+            break
+        updates, new_state = update(grads, opt_state, u)
+        trial = _choose(~frozen, _moved(u, updates, jnp.asarray(lr_scale, dtype)), u)
+        t_values, t_terms, t_grads = engine(trial, frozen)
+        ok = _finite_members(t_values, t_grads) | frozen
+        # A member whose new point is non-finite goes back and halves its step; the others move.
+        u, opt_state = _choose(ok, trial, u), _choose(ok, new_state, opt_state)
+        values = np.where(ok, t_values, values)
+        terms = {k: np.where(ok, t_terms[k], terms[k]) for k in terms}
+        grads = {k: np.where(ok, np.asarray(t_grads[k]), np.asarray(grads[k])) for k in grads}
+        lr_scale = np.where(ok, lr_scale, 0.5 * lr_scale)
+        step += 1
+        new_steps += 1
+        history += _rows(step, values, terms, to_values(spec, u), grads, lr_scale, ~ok, frozen)
+        if checkpoint is not None:
+            _save(checkpoint, stamp, step, u, opt_state, lr_scale, frozen)
+            _write_history(history, out / "history.csv")
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"best {np.min(values):.4g}, {int(np.sum(values <= 0))} meet")
+    if bar is not None:
+        bar.close()
+    if checkpoint is not None:
+        _write_history(history, out / "history.csv")
+    final = to_values(spec, u)
+    best = int(np.argmin(values))
+    result = PopulationResult(history, starts, final, values, best)
+    if max_steps is not None and step < steps and new_steps >= max_steps:
+        return result  # interrupted on purpose: the checkpoint holds the state
+    if finish:
+        _finish(spec, result, out, dtype)
+    return result
+
+
+def _moved(u, updates, scale):
+    return jax.tree.map(lambda p, d: p + scale * d, u, updates)
+
+
+def _choose(mask, new, old):
+    """Per member (the trailing axis): ``new`` where ``mask``, else ``old``."""
+    mask = jnp.asarray(mask)
+    return jax.tree.map(lambda a, b: jnp.where(mask, a, b), new, old)
+
+
+def _rows(step, values, terms, member_vals, grads, lr_scale, rejected, frozen) -> list[dict]:
+    norms = _member_norms(grads)
+    return [
+        _row(step, m, values[m], terms, member_vals, norms[m], lr_scale[m], rejected[m], frozen[m])
+        for m in range(len(values))
+    ]
+
+
+def _finish(spec: TuneSpec, result: PopulationResult, out, dtype):
+    """Claims of every member at the horizon; the best member (meeting all claims if any,
+    lowest loss first) rerun by ``simulate``; the output files."""
+    from .simulation import simulate
+
+    claims = evaluate(spec, result.final, dtype)
+    met = [m for m, c in enumerate(claims) if c["met"]]
+    order = sorted(met or range(len(claims)), key=lambda m: (result.losses[m], m))
+    result.best = order[0]
+    result.claims = claims
+    best_values = member_values(result.final, result.best)
+    scenario = tuned_scenario(spec, best_values)
+    result.tuned_scenario = scenario
+    after = simulate(scenario, dtype=dtype)
+    result.summary = {
+        "members": len(claims),
+        "members_meeting_all_claims": len(met),
+        "best_member": result.best,
+        "best_loss": float(result.losses[result.best]),
+        "start": member_values(result.start, result.best),
+        "tuned": best_values,
+        "metrics": after.metrics,
+        "claims": {c.text: bool(c.held) for c in fig1_claims(scenario, after.metrics)},
+        "steps": max(row["step"] for row in result.history),
+    }
+    if out is None:
+        return
+    from . import plotting
+    from .simulation import simulate as rerun
+
+    scenario.save(out / "tuned.toml")
+    (out / "final_metrics.json").write_text(json.dumps(after.metrics, indent=2) + "\n")
+    (out / "tune_summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
+    _write_population(out / "population.csv", spec, result)
+    best_history = [row for row in result.history if row["member"] == result.best]
+    plotting.loss_curve(best_history, out / "loss_curve.png")
+    plotting.before_after(rerun(spec.base, dtype=dtype), after, out / "before_after.png")
+
+
+def _write_population(path, spec: TuneSpec, result: PopulationResult):
+    rows = []
+    for m, c in enumerate(result.claims):
+        row = {"member": m, "loss": float(result.losses[m]), "met_all_claims": c["met"]}
+        for prefix, vals in (("start", result.start), ("end", result.final)):
+            for key, v in member_values(vals, m).items():
+                if isinstance(v, list):
+                    row |= {f"{prefix}:{key}[{i}]": x for i, x in enumerate(v)}
+                else:
+                    row[f"{prefix}:{key}"] = v
+        for name, held in zip(
+            ("claim_distance", "claim_inside", "claim_spacing", "claim_velocity"), c["claims"]
+        ):
+            row[name] = held
+        for key in (
+            "status",
+            "min_distance",
+            "fraction_inside_final",
+            "final_min_distance",
+            "final_max_velocity_error",
+        ):
+            row[key] = c["metrics"][key]
+        rows.append(row)
+    _write_csv(path, rows)
+
+
+def _write_csv(path: pathlib.Path, rows: list[dict]):
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def _write_history(history, path):
+    if history:
+        _write_csv(path, history)
+
+
+def _read_history(path: pathlib.Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as fh:
+        rows = list(csv.DictReader(fh))
+    ints, bools = ("step", "member", "rejected"), ("completed", "frozen")
+    return [
+        {k: int(v) if k in ints else (v == "True") if k in bools else float(v) for k, v in row.items()}
+        for row in rows
+    ]
+
+
+def _save(path: pathlib.Path, stamp, step, u, opt_state, lr_scale, frozen):
+    leaves = jax.tree.leaves((u, opt_state))
+    tmp = path.with_suffix(".tmp.npz")
+    meta = json.dumps({"fingerprint": stamp, "step": step})
+    np.savez(tmp, *[np.asarray(leaf) for leaf in leaves], lr_scale=lr_scale, frozen=frozen, meta=meta)
+    tmp.replace(path)
+
+
+def _load(path: pathlib.Path, stamp, template):
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+        if meta.get("fingerprint") != stamp:
+            raise ValueError(
+                f"{path}: this checkpoint belongs to another tune (a different tune file, base scenario "
+                "or starting population); use another --out folder, or delete the checkpoint to start over"
+            )
+        like = jax.tree.leaves(template)
+        leaves = [jnp.asarray(data[f"arr_{i}"], dtype=jnp.asarray(t).dtype) for i, t in enumerate(like)]
+        lr_scale, frozen = data["lr_scale"], data["frozen"]
+    u, opt_state = jax.tree.unflatten(jax.tree.structure(template), leaves)
+    return meta["step"], u, opt_state, lr_scale, frozen
+
+
+def screen(
+    spec: TuneSpec, members: int, out_dir, *, seed: int = 0, dtype=None, progress=False
+) -> pathlib.Path:
+    """A random sweep of ``members`` over the parameters' ranges through the sweep engine
+    (resumable chunks in ``out_dir``); returns its ``results.csv``."""
+    axes = {}
+    for column, parameter, _ in entries(spec):
+        lo, hi = parameter.draw_range()
+        axes[column] = {"loguniform" if parameter.transform == "log" else "uniform": [lo, hi]}
+    data = dict(spec.sweep_base, mode="random", samples=members, seed=seed, axes=axes)
+    base_dir = pathlib.Path(spec.base_dir) if spec.base_dir else None
+    sweep_spec = sweep_lib.parse_sweep(data, source=json.dumps(data), base_dir=base_dir)
+    out = pathlib.Path(out_dir)
+    sweep_lib.sweep(sweep_spec, out, dtype=dtype, progress=progress)
+    return out / "results.csv"
+
+
+def screen_then_refine(
+    spec: TuneSpec, out_dir=None, *, members: int, dtype=None, progress=False, **kwargs
+) -> PopulationResult:
+    """``regionreach tune FILE --screen N``: a random sweep of ``members`` over the
+    parameters' ranges (resumable, in ``OUT/screen``), then the gradient refinement of its
+    ``population.top`` best members (ranked by ``population.rank_by``)."""
+    population = spec.population or Population()
+    if members < population.top:
+        raise ValueError(
+            f"--screen {members}: too few members to pick the top {population.top} from "
+            f"(population.top); screen at least {population.top}"
+        )
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    screen_dir = out / "screen" if out is not None else pathlib.Path(tempfile.mkdtemp(prefix="screen"))
+    table = screen(spec, members, screen_dir, seed=population.seed, dtype=dtype, progress=progress)
+    starts = from_results(spec, table, population.top, population.rank_by)
+    return tune_population(
+        dataclasses.replace(spec, population=population),
+        out,
+        starts=starts,
+        dtype=dtype,
+        progress=progress,
+        **kwargs,
+    )
+
+
+def summary_lines(result: PopulationResult) -> list[str]:
+    s = result.summary
+    lines = [
+        f"{s['members']} members, {s['steps']} steps: {s['members_meeting_all_claims']} meet all four "
+        "claims at the tune horizon",
+        f"best member {s['best_member']}: loss {s['best_loss']:.4g}",
+    ]
+    for key in s["tuned"]:
+        lines.append(f"  {key}: {s['start'][key]} -> {s['tuned'][key]}")
+    m = s["metrics"]
+    lines.append(
+        f"tuned rerun: {m['status']}; min distance {m['min_distance']:.3g}, inside "
+        f"{m['fraction_inside_final']:.3g}, final min distance {m['final_min_distance']:.3g}, "
+        f"velocity error {m['final_max_velocity_error']:.3g}; claims "
+        + (
+            "all hold"
+            if all(s["claims"].values())
+            else "fail: " + "; ".join(k for k, v in s["claims"].items() if not v)
+        )
+    )
+    return lines
