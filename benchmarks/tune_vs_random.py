@@ -1,0 +1,197 @@
+"""Gradient tuning against random search, on one tune file's parameter space and budget.
+
+On the same wall-clock budget (compiles included: a user waits for them too), in one run:
+
+- **(a) random**: chunks of ``--chunk`` random members (log-uniform over each entry's range)
+  through the sweep engine, until the budget is spent;
+- **(b) gradient**: a batched multi-start population of ``--members`` (member 0 the file's
+  start, the rest drawn in the ranges) descending the tune file's loss until the budget;
+- **(c) screen+refine**: random chunks for half the budget, then the top ``--members`` of
+  them (ranked by their claims) descending the loss for the other half.
+
+For each: whether some member meets all four Fig. 1 claims at the tune horizon, and whether
+the chosen member (the best claim-meeting one, else the lowest loss) still meets them when
+rerun by ``simulate`` over 30 s; the best claims loss (for (a), of its 16 best-ranked members,
+measured after the budget); the best velocity error among claim-meeting members; the
+rollouts used and the wall time.
+
+    python benchmarks/tune_vs_random.py --tune sweeps/tune_paper.toml --budget 60 240 [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import platform
+import sys
+import time
+
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count()}"
+    )
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import regionreach_jax as rr  # noqa: E402
+from regionreach_jax import population as pop  # noqa: E402
+from regionreach_jax import sweep as sweep_lib  # noqa: E402
+from regionreach_jax import tune as tune_lib  # noqa: E402
+
+DTYPE = jnp.float64
+RANKED = 16  # random members whose claims loss is measured after the budget
+
+
+def _random_rows(spec, budget_s: float, chunk: int, seed0: int) -> tuple[list[dict], int]:
+    """Random members in chunks through the sweep engine until ``budget_s`` has passed."""
+    axes = {}
+    for column, parameter, _ in pop.entries(spec):
+        lo, hi = parameter.draw_range()
+        axes[column] = {"loguniform" if parameter.transform == "log" else "uniform": [lo, hi]}
+    rows, start, seed = [], time.perf_counter(), seed0
+    while time.perf_counter() - start < budget_s:
+        data = dict(spec.sweep_base, mode="random", samples=chunk, seed=seed, axes=axes)
+        rows += sweep_lib.sweep(sweep_lib.parse_sweep(data), chunk_size=chunk)
+        seed += 1
+    return rows, len(rows)
+
+
+def _met(scenario, metrics: dict) -> bool:
+    return all(c.held for c in rr.fig1_claims(scenario, metrics))
+
+
+def _values_of_rows(spec, rows):
+    columns = [c for c, _, _ in pop.entries(spec)]
+    return pop._assemble(spec, {c: np.array([float(r[c]) for r in rows]) for c in columns})
+
+
+def _at_30s(spec, values: dict, member: int) -> bool:
+    scenario = tune_lib.tuned_scenario(spec, pop.member_values(values, member)).replace(t_final=30.0)
+    return _met(scenario, rr.simulate(scenario, dtype=DTYPE).metrics)
+
+
+def random_search(spec, budget_s, chunk, seed=1000) -> dict:
+    t0 = time.perf_counter()
+    rows, rollouts = _random_rows(spec, budget_s, chunk, seed)
+    wall = time.perf_counter() - t0
+    data = spec.base.data
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    ranked = sorted(range(len(rows)), key=lambda i: pop._rank_key(rows[i], "claims", r, R, 0.1))[:RANKED]
+    values = _values_of_rows(spec, [rows[i] for i in ranked])
+    losses, _, _ = pop.Engine(spec, len(ranked), DTYPE)(
+        pop.to_unconstrained(spec, values, DTYPE), gradient=False
+    )
+    met = [i for i in range(len(rows)) if rows[i]["status"] == "completed" and _met(spec.base, rows[i])]
+    best_error = min((rows[i]["final_max_velocity_error"] for i in met), default=None)
+    chosen = (
+        min(met, key=lambda i: rows[i]["final_max_velocity_error"]) if met else ranked[int(np.argmin(losses))]
+    )
+    return {
+        "method": "random",
+        "wall_s": wall,
+        "rollouts": rollouts,
+        "best_loss": float(np.min(losses)),
+        "met_claims": bool(met),
+        "members_meeting_claims": len(met),
+        "met_claims_30s": _at_30s(spec, _values_of_rows(spec, [rows[chosen]]), 0),
+        "best_velocity_error": best_error,
+    }
+
+
+def _descend(spec, starts, budget_s, t0, method, extra_rollouts=0) -> dict:
+    result = pop.tune_population(
+        spec, starts=starts, steps=10**6, budget_s=budget_s, dtype=DTYPE, finish=False
+    )
+    wall = time.perf_counter() - t0
+    steps = max(row["step"] for row in result.history)
+    size = len(result.losses)
+    claims = pop.evaluate(spec, result.final, DTYPE)
+    met = [m for m, c in enumerate(claims) if c["met"]]
+    chosen = min(met or range(size), key=lambda m: (result.losses[m], m))
+    return {
+        "method": method,
+        "wall_s": wall,
+        "rollouts": extra_rollouts + size * (steps + 1),
+        "steps": steps,
+        "best_loss": float(np.min(result.losses)),
+        "met_claims": bool(met),
+        "members_meeting_claims": len(met),
+        "met_claims_30s": _at_30s(spec, result.final, chosen),
+        "best_velocity_error": min(
+            (claims[m]["metrics"]["final_max_velocity_error"] for m in met), default=None
+        ),
+    }
+
+
+def gradient(spec, budget_s, members, seed=0) -> dict:
+    t0 = time.perf_counter()
+    return _descend(spec, pop.draw(spec, members, seed), budget_s, t0, "gradient")
+
+
+def screen_refine(spec, budget_s, members, chunk, seed=2000) -> dict:
+    t0 = time.perf_counter()
+    rows, rollouts = _random_rows(spec, budget_s / 2, chunk, seed)
+    data = spec.base.data
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    ranked = sorted(rows, key=lambda row: pop._rank_key(row, "claims", r, R, 0.1))[:members]
+    remaining = budget_s - (time.perf_counter() - t0)
+    return _descend(spec, _values_of_rows(spec, ranked), remaining, t0, "screen+refine", rollouts)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--tune", type=pathlib.Path, required=True, help="a tune file (its parameter space)")
+    parser.add_argument("--budget", type=float, nargs="+", default=[60.0, 240.0], help="seconds")
+    parser.add_argument("--members", type=int, default=16, help="gradient population size")
+    parser.add_argument("--chunk", type=int, default=256, help="random members per sweep chunk")
+    parser.add_argument("--methods", nargs="+", default=["random", "gradient", "screen+refine"])
+    parser.add_argument("--json", type=pathlib.Path)
+    args = parser.parse_args(argv)
+    spec = tune_lib.load_tune(args.tune)
+    if spec.population is None:
+        spec = tune_lib.dataclasses.replace(spec, population=tune_lib.Population(size=args.members))
+    rows = []
+    print(f"{args.tune}: {len(pop.entries(spec))} entries, horizon {spec.base.data['t_final']} s")
+    head = f"{'method':<15}{'budget s':>9}{'wall s':>8}{'rollouts':>10}{'best loss':>11}"
+    print(head + f"{'met':>5}{'met 30 s':>9}{'best v err':>11}")
+    for budget in args.budget:
+        for method in args.methods:
+            if method == "random":
+                row = random_search(spec, budget, args.chunk)
+            elif method == "gradient":
+                row = gradient(spec, budget, args.members)
+            else:
+                row = screen_refine(spec, budget, args.members, args.chunk)
+            row["budget_s"] = budget
+            rows.append(row)
+            error = row["best_velocity_error"]
+            print(
+                f"{row['method']:<15}{budget:>9.0f}{row['wall_s']:>8.0f}{row['rollouts']:>10}"
+                f"{row['best_loss']:>11.4g}{str(row['met_claims']):>5}{str(row['met_claims_30s']):>9}"
+                f"{error if error is None else round(error, 4)!s:>11}",
+                flush=True,
+            )
+    result = {
+        "tune": str(args.tune),
+        "members": args.members,
+        "rows": rows,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "devices": len(jax.local_devices()),
+            "python": platform.python_version(),
+        },
+    }
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)
