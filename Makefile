@@ -15,9 +15,12 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/regionreach simulate --preset paper --out out/paper
 
-# The whole suite, the slow checks of the headline claims included (what CI runs).
+# The whole suite, the slow checks of the headline claims included (what CI runs), in two
+# processes: one process compiling every program of the suite crashed inside XLA's compiler
+# (a segfault, then an abort, at 6.8 GB resident) after some 150 tests.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m 'not slow'
+	$(BIN)/python -m pytest -q -m slow
 
 # The quick development loop: everything but the tests marked slow.
 test-fast: $(STAMP)
