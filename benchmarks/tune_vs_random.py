@@ -1,6 +1,7 @@
 """Gradient tuning against random search, on one tune file's parameter space and budget.
 
-On the same wall-clock budget (compiles included: a user waits for them too), in one run:
+On the same wall-clock budget (compiles included: a user waits for them too), in one run,
+each method in a fresh process (so none inherits another's compiled programs):
 
 - **(a) random**: chunks of ``--chunk`` random members (log-uniform over each entry's range)
   through the sweep engine, until the budget is spent;
@@ -25,6 +26,7 @@ import json
 import os
 import pathlib
 import platform
+import subprocess
 import sys
 import time
 
@@ -152,28 +154,39 @@ def main(argv=None) -> dict:
     parser.add_argument("--chunk", type=int, default=256, help="random members per sweep chunk")
     parser.add_argument("--methods", nargs="+", default=["random", "gradient", "screen+refine"])
     parser.add_argument("--json", type=pathlib.Path)
+    parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # child process: METHOD BUDGET
     args = parser.parse_args(argv)
     spec = tune_lib.load_tune(args.tune)
     if spec.population is None:
         spec = tune_lib.dataclasses.replace(spec, population=tune_lib.Population(size=args.members))
+    if args.one:
+        method, budget = args.one[0], float(args.one[1])
+        if method == "random":
+            row = random_search(spec, budget, args.chunk)
+        elif method == "gradient":
+            row = gradient(spec, budget, args.members)
+        else:
+            row = screen_refine(spec, budget, args.members, args.chunk)
+        print(json.dumps(row))
+        return {}
     rows = []
     print(f"{args.tune}: {len(pop.entries(spec))} entries, horizon {spec.base.data['t_final']} s")
     head = f"{'method':<15}{'budget s':>9}{'wall s':>8}{'rollouts':>10}{'best loss':>11}"
-    print(head + f"{'met':>5}{'met 30 s':>9}{'best v err':>11}")
+    print(head + f"{'met':>6}{'met 30 s':>9}{'best v err':>11}")
     for budget in args.budget:
         for method in args.methods:
-            if method == "random":
-                row = random_search(spec, budget, args.chunk)
-            elif method == "gradient":
-                row = gradient(spec, budget, args.members)
-            else:
-                row = screen_refine(spec, budget, args.members, args.chunk)
+            command = [sys.executable, __file__, "--tune", str(args.tune), "--one", method, str(budget)]
+            command += ["--members", str(args.members), "--chunk", str(args.chunk)]
+            done = subprocess.run(command, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"{method} at {budget} s failed:\n{done.stderr[-3000:]}")
+            row = json.loads(done.stdout.strip().splitlines()[-1])
             row["budget_s"] = budget
             rows.append(row)
             error = row["best_velocity_error"]
             print(
                 f"{row['method']:<15}{budget:>9.0f}{row['wall_s']:>8.0f}{row['rollouts']:>10}"
-                f"{row['best_loss']:>11.4g}{str(row['met_claims']):>5}{str(row['met_claims_30s']):>9}"
+                f"{row['best_loss']:>11.4g}{str(row['met_claims']):>6}{str(row['met_claims_30s']):>9}"
                 f"{error if error is None else round(error, 4)!s:>11}",
                 flush=True,
             )
@@ -194,4 +207,4 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    sys.exit(main() and 0)
+    main()

@@ -155,16 +155,12 @@ def cmd_tune(args) -> int:
         from . import population
 
         options = {"steps": args.steps, "dtype": dtype, "progress": not args.quiet}
-        screen = args.screen if args.screen is not None else (spec.population.screen or None)
-        if screen is not None:
-            result = population.screen_then_refine(spec, args.out, members=screen, **options)
-        else:
-            result = population.tune_population(spec, args.out, **options)
+        result = population.run(spec, args.out, screen=args.screen, **options)
         print("\n".join(population.summary_lines(result)))
         print(
             f"wrote {args.out}/: history.csv, population.csv, tuned.toml, final_metrics.json, "
             "tune_summary.json, loss_curve.png, before_after.png, checkpoint.npz"
-            + (", screen/" if screen is not None else "")
+            + (", screen/" if (pathlib.Path(args.out) / "screen").exists() else "")
         )
         return 0
     result = tune_lib.tune(spec, args.out, steps=args.steps, dtype=dtype, progress=not args.quiet)

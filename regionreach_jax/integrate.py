@@ -238,7 +238,7 @@ def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
         rejected=jnp.zeros(batch, jnp.int32),
     )
     first_stage = _vector_field(cfg)(zero, state, (params, neighbors)) if cfg.adaptive else None
-    return Carry(state, monitors, clock, first_stage, loss, neighbors)
+    return Carry(state, jax.lax.stop_gradient(monitors), clock, first_stage, loss, neighbors)
 
 
 def finished(cfg: Config, carry: Carry) -> jax.Array:
@@ -476,6 +476,9 @@ def make_attempt(
             inside_since=inside_since,
             steps_done=jnp.where(accept, k + 1, k),
         )
+        # Monitors are read, never differentiated (no loss uses them): cutting their tangents
+        # spares reverse mode the all-pairs minimum and the extremes at every step.
+        monitors = jax.lax.stop_gradient(monitors)
         clock = Clock(
             t=jnp.where(active, t_now, clock.t),
             h=h_next,
@@ -660,8 +663,9 @@ def solve(
     frozen: jax.Array | None = None,
 ) -> Carry:
     """The whole run as a bounded ``lax.scan`` of :func:`max_attempts` attempts (reverse-mode
-    differentiable, for fixed and adaptive steps alike); attempts after the run finished
-    are skipped by ``lax.cond``. ``frozen [*B]``: ensemble members that start stopped (their
+    differentiable, for fixed and adaptive steps alike); once every run has finished, the
+    remaining checkpoint chunks are skipped by ``lax.cond`` (within a chunk, a finished
+    run's attempts are no-ops). ``frozen [*B]``: ensemble members that start stopped (their
     results are meaningless; a batch whose members are all frozen skips every attempt).
 
     ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
@@ -674,17 +678,25 @@ def solve(
         carry = freeze(carry, frozen)
     total = max_attempts(cfg)
 
+    # Finished runs are skipped a chunk at a time, not per attempt: a cond in every attempt
+    # measured 20-50 % of a gradient's time (its residuals and its transpose per step).
     def body(c, _):
-        c = jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, lambda c: attempt(params, c), c)
-        return c, None
+        return attempt(params, c), None
+
+    def skipping(c, _):
+        return jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, lambda c: attempt(params, c), c), None
 
     if checkpoint_every is None or checkpoint_every >= total:
-        return jax.lax.scan(body, carry, None, length=total)[0]
+        # One plain scan: an adaptive run's attempt budget is mostly unused, so skip per attempt.
+        return jax.lax.scan(skipping if cfg.adaptive else body, carry, None, length=total)[0]
     chunks, rest = divmod(total, checkpoint_every)
 
     @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(_CONTROL_NAME))
     def chunk(c, _):
-        return jax.lax.scan(body, c, None, length=checkpoint_every)[0], None
+        def run(c):
+            return jax.lax.scan(body, c, None, length=checkpoint_every)[0]
+
+        return jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, run, c), None
 
     carry = jax.lax.scan(chunk, carry, None, length=chunks)[0]
     if rest:

@@ -673,3 +673,13 @@ def summary_lines(result: PopulationResult) -> list[str]:
         )
     )
     return lines
+
+
+def run(spec: TuneSpec, out_dir=None, *, screen: int | None = None, **kwargs) -> PopulationResult:
+    """What ``regionreach tune FILE --out DIR [--screen N]`` does with a population: screen
+    then refine (``--screen N`` or ``population.screen``), or refine the file's
+    ``[population]`` (draws or ``init_from``)."""
+    screen = screen if screen is not None else (spec.population.screen if spec.population else 0) or None
+    if screen is not None:
+        return screen_then_refine(spec, out_dir, members=screen, **kwargs)
+    return tune_population(spec, out_dir, **kwargs)

@@ -199,15 +199,19 @@ def _nonfinite_safe(step):
         return jnp.all(jnp.isfinite(leaf))
 
     def fwd(*args):
-        out, vjp = jax.vjp(step, *args)
+        out = step(*args)
         batch = jnp.shape(args[0])
         finite = functools.reduce(
             jnp.logical_and, [per_member(leaf, batch) for leaf in jax.tree.leaves(out)], jnp.ones(batch, bool)
         )
-        return out, (vjp, finite)
+        # Keep the step's inputs, not its linearisation: the backward pass recomputes the
+        # step. Storing every intermediate of every step cost more in residual traffic than
+        # the recompute (measured: the gradient took 29x the forward, now about 4x).
+        return out, (args, finite)
 
     def bwd(res, cotangent):
-        vjp, finite = res
+        args, finite = res
+        _, vjp = jax.vjp(step, *args)
         grads = vjp(cotangent)
         nb = finite.ndim
 
@@ -833,6 +837,11 @@ def tune(
     """
     from .simulation import simulate
 
+    if spec.population is not None:
+        raise ValueError(
+            "population: this tune file describes a population; run it with "
+            "regionreach_jax.population.run(spec, out_dir) (what `regionreach tune` does)"
+        )
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     steps = steps or spec.steps
     u0 = {

@@ -122,6 +122,8 @@ def test_bad_starting_tables_get_clear_errors(tmp_path):
         pop.from_results(spec, tmp_path, 2)
     with pytest.raises(ValueError, match=r"--screen 4: too few members to pick the top 8"):
         pop.screen_then_refine(tune_lib.parse_tune(tune_data(population={"size": 3, "top": 8})), members=4)
+    with pytest.raises(ValueError, match=r"this tune file describes a population; run it with"):
+        tune_lib.tune(spec)
     unranged = tune_lib.parse_tune(tune_data(parameters={"gains.beta0": {}}))
     with pytest.raises(ValueError, match=r"parameters.gains.beta0: a population needs a range"):
         pop.draw(unranged, 4, 0)
