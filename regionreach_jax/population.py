@@ -32,7 +32,16 @@ from . import metrics
 from . import sweep as sweep_lib
 from .controller import Config, Params
 from .simulation import fig1_claims
-from .tune import Parameter, Population, TuneSpec, _with_values, make_loss, make_optimizer, tuned_scenario
+from .tune import (
+    Parameter,
+    Population,
+    TuneSpec,
+    _with_values,
+    _write_history,
+    make_loss,
+    make_optimizer,
+    tuned_scenario,
+)
 
 # ----------------------------------------------------------------------------- entries
 
@@ -557,21 +566,7 @@ def _write_population(path, spec: TuneSpec, result: PopulationResult):
         ):
             row[key] = c["metrics"][key]
         rows.append(row)
-    _write_csv(path, rows)
-
-
-def _write_csv(path: pathlib.Path, rows: list[dict]):
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    tmp.replace(path)
-
-
-def _write_history(history, path):
-    if history:
-        _write_csv(path, history)
+    _write_history(rows, path)
 
 
 def _read_history(path: pathlib.Path) -> list[dict]:
