@@ -29,6 +29,9 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from timing import write_json  # noqa: E402
+
 PROBE = r"""
 import json, sys, time
 t0 = time.perf_counter()
@@ -130,10 +133,7 @@ def main(argv=None) -> dict:
         "rows": rows,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version()},
     }
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=2) + "\n")
-    return figures
+    return write_json(args.json, figures)
 
 
 if __name__ == "__main__":

@@ -145,6 +145,13 @@ def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
     }
 
 
+def _line(row: dict) -> str:
+    return (
+        f"{row['steps']:>7}{str(row['checkpoint']):>6}{row['forward_s']:>11.3f}{row['gradient_s']:>12.3f}"
+        f"{row['ratio']:>7.2f}{row['gradient_compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
+    )
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[1000, 30000])
@@ -195,10 +202,7 @@ def main(argv=None) -> dict:
                 print(f"{steps:>7}{str(checkpoint):>6}  failed: {row['error']}")
             else:
                 row = json.loads(done.stdout.strip().splitlines()[-1])
-                print(
-                    f"{steps:>7}{str(checkpoint):>6}{row['forward_s']:>11.3f}{row['gradient_s']:>12.3f}"
-                    f"{row['ratio']:>7.2f}{row['gradient_compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
-                )
+                print(_line(row))
             rows.append(row)
     if args.members:
         import os
@@ -220,9 +224,7 @@ def main(argv=None) -> dict:
         else:
             row = json.loads(done.stdout.strip().splitlines()[-1])
             print(
-                f"{row['steps']:>7}{'True':>6}{row['forward_s']:>11.3f}{row['gradient_s']:>12.3f}"
-                f"{row['ratio']:>7.2f}{row['gradient_compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
-                f"   <- {row['members']} members on {row['devices']} devices: "
+                _line(row) + f"   <- {row['members']} members on {row['devices']} devices: "
                 f"{row['forward_per_member_s'] * 1e3:.1f} ms forward, "
                 f"{row['gradient_per_member_s'] * 1e3:.1f} ms gradient per member"
             )

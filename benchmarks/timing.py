@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import pathlib
 import time
 
 
@@ -14,3 +16,11 @@ def best_time(run, repeats: int) -> float:
         run()
         best = min(best, time.perf_counter() - t0)
     return best
+
+
+def write_json(path: pathlib.Path | None, figures: dict) -> dict:
+    """Write a benchmark's figures to ``path`` (if given; folders created) and return them."""
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(figures, indent=2) + "\n")
+    return figures

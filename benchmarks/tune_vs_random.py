@@ -46,6 +46,9 @@ from regionreach_jax import population as pop  # noqa: E402
 from regionreach_jax import sweep as sweep_lib  # noqa: E402
 from regionreach_jax import tune as tune_lib  # noqa: E402
 
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from timing import write_json  # noqa: E402
+
 DTYPE = jnp.float64
 RANKED = 16  # random members whose claims loss is measured after the budget
 
@@ -200,10 +203,7 @@ def main(argv=None) -> dict:
             "python": platform.python_version(),
         },
     }
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-    return result
+    return write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -596,8 +596,8 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
             )
             return c, rows
 
-        row = saved_row(cfg, params, carry)
-        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), row)
+        shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
+        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), shapes)
         carry, rows = jax.lax.while_loop(lambda loop: pending(loop[0]), body, (carry, empty))
         filled = jnp.arange(blocks) < carry.clock.next_save - first
         last = saved_row(cfg, params, carry)

@@ -273,15 +273,11 @@ class Engine:
         self.spec = spec
         self.dtype = dtype
 
-    def _pad(self, leaf):
-        extra = self.padded - leaf.shape[-1]
-        return jnp.concatenate([leaf, jnp.repeat(leaf[..., -1:], extra, axis=-1)], axis=-1) if extra else leaf
-
     def __call__(self, u: dict, frozen=None, *, gradient: bool = True):
         frozen = np.zeros(self.size, bool) if frozen is None else np.asarray(frozen, bool)
         padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.size, bool)])
         values, terms, grads = _population_loss(
-            jax.tree.map(self._pad, u),
+            sweep_lib._pad_members(u, self.padded),  # copies of the last member
             self.base,
             padded_frozen,
             cfg=self.cfg,

@@ -466,8 +466,9 @@ def run_members(
     )
     carry = integrate.start(params, cfg=cfg)
     padding = jnp.arange(per_device * len(devices)) >= (batch if active is None else active)
-    status = jnp.where(padding, integrate.MAX_STEPS, carry.monitors.status).astype(jnp.int32)
-    status = jax.device_put(status, carry.monitors.status.sharding)
+    sharding = carry.monitors.status.sharding
+    carry = integrate.freeze(carry, padding)
+    status = jax.device_put(carry.monitors.status, sharding)
     carry = dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
