@@ -21,6 +21,18 @@ def _enable_dtype(f32: bool):
     return jnp.float32 if f32 else jnp.float64
 
 
+def _setup_jax(args):
+    """float64 unless --f32, and the persistent compile cache (before the first compile).
+    The console script turns the cache on by default; ``main([...])`` from Python only when
+    --compile-cache is given, so a caller's process keeps its own JAX settings."""
+    dtype = _enable_dtype(args.f32)
+    if args.own_process or args.compile_cache is not None:
+        from . import compile_cache
+
+        compile_cache.enable(args.compile_cache)
+    return dtype
+
+
 def _load(args):
     from .scenario import load_scenario, preset
 
@@ -48,7 +60,7 @@ def _load(args):
 
 
 def cmd_simulate(args) -> int:
-    dtype = _enable_dtype(args.f32)
+    dtype = _setup_jax(args)
     from . import plotting
     from .simulation import control_inputs, simulate, summary_lines
 
@@ -100,31 +112,70 @@ def _use_all_cores(args):
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
 
 
+def _process(args):
+    """``--process INDEX COUNT`` or ``--process slurm`` -> ``(index, count)`` (or None)."""
+    if not args.process:
+        return None
+    from .sweep import slurm_process
+
+    if args.process == ["slurm"]:
+        return slurm_process()
+    if len(args.process) != 2 or not all(value.isdigit() for value in args.process):
+        raise ValueError(f"--process: expected INDEX COUNT or slurm, got {' '.join(args.process)}")
+    index, count = map(int, args.process)
+    if not 0 <= index < count:
+        raise ValueError(f"--process {index} {count}: expected 0 <= INDEX < COUNT")
+    return index, count
+
+
 def cmd_sweep(args) -> int:
-    _use_all_cores(args)
-    dtype = _enable_dtype(args.f32)
+    if args.dask and args.process:
+        raise ValueError("--dask and --process: give one (Dask's scheduler shares the chunks out itself)")
+    process = _process(args)
+    if args.dask:
+        from .dask_cluster import parse_target
+
+        parse_target(args.dask)  # a bad target fails before JAX starts
+    else:
+        _use_all_cores(args)  # with --dask the workers compute, each with its own devices
+    dtype = _setup_jax(args)
     from . import sweep as sweep_lib
 
     spec = sweep_lib.load_sweep(args.file)
     if args.recheck and spec.recheck is None:
         spec = sweep_lib.with_recheck(spec)
-    rows = sweep_lib.sweep(
-        spec,
-        args.out,
-        chunk_size=args.chunk_size,
-        dtype=dtype,
-        progress=not args.quiet,
-        process=tuple(args.process) if args.process else None,
-    )
-    lines = sweep_lib.summary_lines(rows, metric=args.metric)
-    print("\n".join(lines))
-    if len(rows) < spec.num_members:
+    options = {"chunk_size": args.chunk_size, "dtype": dtype, "progress": not args.quiet}
+    try:
+        if args.dask:
+            from .dask_cluster import client
+
+            with client(args.dask, cache=args.compile_cache) as dask_client:
+                executor = dask_client.get_executor(retries=args.retries)
+                rows = sweep_lib.sweep(spec, args.out, executor=executor, **options)
+        else:
+            rows = sweep_lib.sweep(spec, args.out, process=process, **options)
+    except sweep_lib.ChunksFailed as err:
+        print(f"regionreach: error: {err}", file=sys.stderr)
+        return 1
+    print("\n".join(sweep_lib.summary_lines(rows, metric=args.metric)))
+    if process is not None and process[1] > 1:
+        state = sweep_lib.read_state(args.out)
         print(
-            f"{len(rows)} of {spec.num_members} members done in {args.out}/chunks/; "
-            "the other processes finish the rest"
+            f"process {process[0]} of {process[1]}: its chunks are done; {len(rows)} of "
+            f"{spec.num_members} members are in {args.out}/chunks/. Once every process has ended: "
+            f"regionreach sweep-collect {args.out} ({state['num_chunks']} chunks)"
         )
         return 0
     print(f"wrote {args.out}/results.csv ({len(rows)} rows), sweep.toml, base_scenario.toml")
+    return 0
+
+
+def cmd_sweep_collect(args) -> int:
+    from . import sweep as sweep_lib
+
+    rows = sweep_lib.collect(None, args.dir)
+    print("\n".join(sweep_lib.summary_lines(rows, metric=args.metric)))
+    print(f"wrote {args.dir}/results.csv ({len(rows)} rows)")
     return 0
 
 
@@ -147,7 +198,7 @@ def cmd_plot_sweep(args) -> int:
 
 def cmd_tune(args) -> int:
     _use_all_cores(args)
-    dtype = _enable_dtype(args.f32)
+    dtype = _setup_jax(args)
     from . import tune as tune_lib
 
     spec = tune_lib.load_tune(args.file)
@@ -198,7 +249,8 @@ def cmd_bench(args, extra) -> int:
 
 def cmd_report(args) -> int:
     _use_all_cores(args)
-    _enable_dtype(False)
+    args.f32 = False
+    _setup_jax(args)
     from . import report
 
     settings = report.Settings.quick() if args.quick else report.Settings()
@@ -210,6 +262,12 @@ def _add_run_options(command) -> None:
     """Options shared by the commands that run simulations."""
     command.add_argument("--f32", action="store_true", help="float32 (default float64)")
     command.add_argument("--quiet", action="store_true", help="no progress bar")
+    command.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        help="persistent compile cache folder ('' disables; default $REGIONREACH_COMPILE_CACHE, "
+        "else the user cache folder: see the README)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -254,10 +312,19 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
     sw.add_argument(
         "--process",
-        type=int,
-        nargs=2,
-        metavar=("INDEX", "COUNT"),
-        help="run chunks INDEX, INDEX+COUNT, ... of a sweep that COUNT processes share through --out",
+        nargs="+",
+        metavar="INDEX COUNT | slurm",
+        help="run chunks INDEX, INDEX+COUNT, ... of a sweep that COUNT processes share through --out "
+        "(slurm: from the job array's task id and count); then `regionreach sweep-collect DIR`",
+    )
+    sw.add_argument(
+        "--dask",
+        metavar="local:N | tcp://HOST:PORT",
+        help="run the chunks on Dask: a local cluster of N worker processes (the cores split among "
+        "them), or a running scheduler; needs pip install -e '.[dask]'",
+    )
+    sw.add_argument(
+        "--retries", type=int, default=1, help="--dask: reruns of a chunk that raised (default 1)"
     )
     sw.add_argument(
         "--recheck",
@@ -267,6 +334,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_run_options(sw)
     sw.set_defaults(func=cmd_sweep)
+    sc = sub.add_parser("sweep-collect", help="write results.csv of a sweep whose chunks ran elsewhere")
+    sc.add_argument("dir", help="a sweep's output folder (e.g. after a Slurm job array)")
+    sc.add_argument("--metric", default="final_max_velocity_error", help="rank members by this metric")
+    sc.set_defaults(func=cmd_sweep_collect)
     ps = sub.add_parser("plot-sweep", help="heatmap (grid) or scatter (random) of a sweep's results")
     ps.add_argument("dir", help="a sweep's output folder")
     ps.add_argument("--x", required=True, help="axis on x (a column of results.csv)")
@@ -295,6 +366,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--data", help="folder for the raw sweep tables (default OUT/reproduction_data)")
     rep.add_argument("--quick", action="store_true", help="tiny sizes and 2 s horizons (a smoke test)")
     rep.add_argument("--quiet", action="store_true", help="no progress bars")
+    rep.add_argument("--compile-cache", metavar="DIR", help="persistent compile cache folder ('' disables)")
     rep.set_defaults(func=cmd_report)
     return parser
 

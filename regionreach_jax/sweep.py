@@ -8,15 +8,20 @@ v0, each kept more than r apart.
 
 Every member differs from the others only in array values (``Params``), so the whole sweep
 compiles once. Members run in chunks, laid out member-minor, split over the local devices
-with ``shard_map`` and stepped in cache-sized blocks (see :func:`run_members`). Each
-finished chunk is written to ``chunks/`` at once, so an interrupted sweep rerun with the
-same output folder skips finished chunks and ends with the same table.
+with ``shard_map`` and stepped in cache-sized blocks (see :func:`run_members`).
+
+A sweep with an output folder runs in three steps that may happen in different processes
+or on different hosts: :func:`plan` (the folder's state and pending chunks), :func:`run_chunk`
+(one chunk, idempotent, published exclusively) and :func:`collect` (``results.csv``). An
+interrupted sweep rerun with the same folder skips finished chunks and ends with the same
+table; :func:`sweep` runs all three here, or hands the chunks to an executor (Dask).
 A member that diverges or crosses the barrier is frozen and reported; it never spoils the
 other members of its chunk, and a chunk whose members have all stopped stops stepping.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import functools
@@ -26,7 +31,12 @@ import json
 import math
 import os
 import pathlib
+import signal
+import socket
+import threading
+import time
 import tomllib
+import uuid
 
 import jax
 import jax.numpy as jnp
@@ -61,6 +71,8 @@ class SweepSpec:
       recheck: ``None``, or the adaptive integrator's options (``integrator``, ``rtol``,
         ``atol``, ``dt_min``, ``dt_max``, ``max_steps``) with which every member that stops
         under RK4 is rerun; its verdict then is the member's ``status``.
+      first_member, digest: set by :meth:`subset` only (the axes then start at member
+        ``first_member``; ``digest`` is the whole sweep's, see :func:`sweep_digest`).
     """
 
     base: Scenario
@@ -69,13 +81,25 @@ class SweepSpec:
     source: str
     ic: dict
     recheck: dict | None = None
+    first_member: int = 0
+    digest: str | None = None
 
     def recheck_scenario(self) -> Scenario:
         """The base with the recheck's adaptive integrator (``recheck`` must be set)."""
         return self.base.replace(**{f"options.{k}": v for k, v in self.recheck.items()})
 
     def member_overrides(self, index: int) -> dict:
-        return {key: values[index] for key, values in self.axes.items() if key != IC_AXIS}
+        return {key: self.axis_value(key, index) for key in self.axes if key != IC_AXIS}
+
+    def axis_value(self, key: str, index: int):
+        """Member ``index``'s value on axis ``key``."""
+        return self.axes[key][index - self.first_member]
+
+    def subset(self, start: int, stop: int) -> SweepSpec:
+        """The same sweep holding only members ``start..stop-1``'s axis values: what one
+        chunk's task needs (a million-member sweep's axes are tens of MB; a chunk's, kB)."""
+        axes = {k: v[start - self.first_member : stop - self.first_member] for k, v in self.axes.items()}
+        return dataclasses.replace(self, axes=axes, first_member=start, digest=sweep_digest(self))
 
 
 def _check_count(name: str, count: int, limit: int):
@@ -317,7 +341,7 @@ def member_scenario(spec: SweepSpec, index: int) -> Scenario:
     """The full scenario of member ``index`` (what a single run of it would use)."""
     overrides = spec.member_overrides(index)
     if IC_AXIS in spec.axes:
-        x0, v0 = perturbed_initial_conditions(spec.base, spec.ic, spec.axes[IC_AXIS][index])
+        x0, v0 = perturbed_initial_conditions(spec.base, spec.ic, spec.axis_value(IC_AXIS, index))
         overrides.update({"robots.x0": x0, "robots.v0": v0})
     return spec.base.replace(**overrides)
 
@@ -518,6 +542,439 @@ def _axis_cell(value):
     return json.dumps(value) if isinstance(value, list) else value
 
 
+STATE_FILE = "sweep_state.json"
+CLAIM_LEASE_S = 120.0
+"""A claim on a chunk (processes sharing a folder without a scheduler) whose holder on
+another host has not refreshed it for this long is taken over; its holder refreshes it every
+quarter lease from a heartbeat thread. On the same host a claim is taken over once its
+process has died."""
+FAULT_ENV = "REGIONREACH_FAULT_KILL_CHUNKS"
+"""Fault injection for the tests: a comma-separated list of chunk ids whose run SIGKILLs its
+own process (a poison chunk), as a segfault or the out-of-memory killer would."""
+
+
+class ChunksFailed(RuntimeError):
+    """Some chunks of a sweep raised or killed their worker; every other chunk is on disk.
+
+    Attributes:
+      failures: chunk id -> the error's text.
+    """
+
+    def __init__(self, out: pathlib.Path, failures: dict[int, str], num_chunks: int):
+        self.failures = dict(sorted(failures.items()))
+        lines = [f"chunk {c}: {text}" for c, text in self.failures.items()]
+        super().__init__(
+            f"{len(failures)} of {num_chunks} chunks failed ({_id_ranges(self.failures)}); the other "
+            f"{num_chunks - len(failures)} are written in {out}/chunks/, and rerunning the same command "
+            "retries only the failed ones:\n  " + "\n  ".join(lines)
+        )
+
+
+def _id_ranges(ids) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
+    ids = sorted(ids)
+    spans, start = [], None
+    for k, c in enumerate(ids):
+        if start is None:
+            start = c
+        if k + 1 == len(ids) or ids[k + 1] != c + 1:
+            spans.append(f"{start}" if start == c else f"{start}-{c}")
+            start = None
+    return ", ".join(spans)
+
+
+def host_devices() -> dict:
+    """This process' devices, as a sweep's layout records them (an executor's workers are
+    asked for theirs before a sweep is planned)."""
+    return {"backend": jax.default_backend(), "local_devices": len(jax.local_devices())}
+
+
+def device_layout(chunk: int, backend: str, local_devices: int) -> dict:
+    """How :func:`run_members` lays a chunk of ``chunk`` members out on ``local_devices``
+    devices: the width of the member blocks one device steps together (what changes the
+    compiled program, and so the last digit of some results)."""
+    per_device = -(-chunk // min(local_devices, chunk))
+    return {"backend": backend, "local_devices": local_devices, "member_block": min(MEMBER_BLOCK, per_device)}
+
+
+def _hash(text: str) -> str:
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def sweep_digest(spec: SweepSpec) -> str:
+    """A hash of everything that defines a sweep's members: its file, the resolved base, the
+    recheck and initial-condition settings, and every axis value."""
+    if spec.digest is not None:
+        return spec.digest
+    h = hashlib.sha256()
+    head = {"source": spec.source, "recheck": spec.recheck, "ic": spec.ic, "members": spec.num_members}
+    h.update((spec.base.to_toml() + json.dumps(head, sort_keys=True)).encode())
+    for key, values in spec.axes.items():
+        h.update(key.encode())
+        try:  # numbers: their bytes (fast for a million members)
+            h.update(np.asarray(values, dtype=float).tobytes())
+        except (TypeError, ValueError):
+            h.update(json.dumps(values).encode())
+    return h.hexdigest()
+
+
+def _state(spec: SweepSpec, chunk: int, dtype_name: str, layout: dict) -> dict:
+    """The sweep state: what every chunk in a folder must have been computed with."""
+    sweep_hash = sweep_digest(spec)
+    setup = f"chunk={chunk} dtype={dtype_name} layout={json.dumps(layout, sort_keys=True)}"
+    return {
+        "fingerprint": _hash(sweep_hash + setup),
+        "sweep": sweep_hash,
+        "num_members": spec.num_members,
+        "chunk_size": chunk,
+        "num_chunks": -(-spec.num_members // chunk),
+        "dtype": dtype_name,
+        "layout": layout,
+    }
+
+
+def _check_state(previous: dict, wanted: dict, out: pathlib.Path) -> None:
+    if previous.get("fingerprint") == wanted["fingerprint"]:
+        return
+    if previous.get("sweep") != wanted["sweep"]:
+        differences = ["a different sweep file or base scenario"]
+    else:
+        differences = [
+            f"{name} {previous.get(key)} (here: {wanted[key]})"
+            for key, name in (("chunk_size", "chunk size"), ("dtype", "dtype"), ("layout", "device layout"))
+            if previous.get(key) != wanted[key]
+        ]
+    hint = ""
+    if previous.get("layout") != wanted["layout"]:
+        hint = (
+            "; results computed on different layouts can differ in the last digit, so they are "
+            "never mixed: give the same devices per process (XLA_FLAGS="
+            "--xla_force_host_platform_device_count=K, or --dask local:N)"
+        )
+    raise ValueError(
+        f"{out}: holds chunks of a different sweep setup: {', '.join(differences)}{hint}; "
+        "use another --out folder or the same settings"
+    )
+
+
+def _unique_tmp(path: pathlib.Path) -> pathlib.Path:
+    """A temporary name no other writer, on this host or another, can pick."""
+    return path.with_name(f".{path.name}.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
+
+
+def _write_atomic(path: pathlib.Path, text: str) -> None:
+    """Replace ``path``'s content at once (readers see the old or the new text, never half)."""
+    tmp = _unique_tmp(path)
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _publish(path: pathlib.Path, text: str) -> bool:
+    """Create ``path`` with ``text`` unless it exists; atomic, and only one of several
+    concurrent writers wins. Returns whether this call wrote it."""
+    tmp = _unique_tmp(path)
+    tmp.write_text(text)
+    try:
+        os.link(tmp, path)  # fails if path exists: exactly one writer
+        return True
+    except FileExistsError:
+        return False
+    except OSError:  # a filesystem without hard links: nearly as good
+        if path.exists():
+            return False
+        tmp.replace(path)
+        return True
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def chunk_path(out_dir, chunk_id: int) -> pathlib.Path:
+    return pathlib.Path(out_dir) / "chunks" / f"chunk_{chunk_id:05d}.json"
+
+
+def read_state(out_dir) -> dict:
+    """A planned sweep folder's state (chunk size, chunk count, dtype, device layout)."""
+    path = pathlib.Path(out_dir) / STATE_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{path} not found: not a sweep folder (`regionreach sweep FILE --out DIR`)")
+    return json.loads(path.read_text())
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """A sweep's output folder, ready for chunks (see :func:`plan`).
+
+    Attributes:
+      out: the folder.
+      state: what every chunk must be computed with (``chunk_size``, ``num_chunks``,
+        ``dtype``, ``layout``, ``fingerprint``), as saved in ``sweep_state.json``.
+      pending: ids of the chunks not on disk when planned.
+    """
+
+    out: pathlib.Path
+    state: dict
+    pending: tuple[int, ...]
+
+    @property
+    def num_chunks(self) -> int:
+        return self.state["num_chunks"]
+
+    def members(self, chunk_id: int) -> range:
+        size = self.state["chunk_size"]
+        return range(chunk_id * size, min((chunk_id + 1) * size, self.state["num_members"]))
+
+
+def _check_sweepable(spec: SweepSpec) -> Config:
+    cfg = spec.base.config()
+    if cfg.uses_neighbor_list:
+        raise ValueError(
+            "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
+            f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
+        )
+    return cfg
+
+
+def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None, devices: dict | None = None):
+    """Prepare ``out_dir`` for a sweep and list its pending chunks.
+
+    Writes the sweep state (``sweep_state.json``: chunk size, dtype, device layout and their
+    fingerprint), the sweep file and the resolved base scenario, each atomically; several
+    processes may plan the same folder at once. A folder that holds chunks of another setup
+    (another sweep, chunk size, dtype or device layout) is refused with the differences named.
+
+    ``devices``: ``{"backend", "local_devices"}`` of the processes that will run the chunks
+    (default: this one's, :func:`host_devices`).
+    """
+    cfg = _check_sweepable(spec)
+    dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
+    devices = devices or host_devices()
+    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, devices["local_devices"])
+    if chunk < 1:
+        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
+    wanted = _state(spec, chunk, dtype_name, device_layout(chunk, **devices))
+    out = pathlib.Path(out_dir)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+    if not _publish(out / STATE_FILE, json.dumps(wanted, indent=1)):
+        _check_state(read_state(out), wanted, out)
+    _write_atomic(out / "sweep.toml", spec.source)
+    _write_atomic(out / "base_scenario.toml", spec.base.to_toml())
+    pending = tuple(c for c in range(wanted["num_chunks"]) if not chunk_path(out, c).exists())
+    return Plan(out, wanted, pending)
+
+
+def _inject_fault(chunk_id: int) -> None:
+    poison = os.environ.get(FAULT_ENV, "")
+    if str(chunk_id) in poison.split(","):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
+    """Run chunk ``chunk_id`` of a planned sweep (:func:`plan`) and write it; idempotent.
+
+    A chunk already on disk is read, not rerun. A new one is written through a temporary
+    name unique to this writer and published with an exclusive link, so of several writers
+    racing on one chunk exactly one writes it and the others count it done. The chunk is
+    refused unless this process' device layout and dtype are the ones the folder was
+    planned with.
+
+    Returns the chunk's record: ``chunk``, ``members`` (first, end), ``layout``, ``writer``
+    (host, pid), ``seconds``, ``rows``, and ``written`` (whether this call wrote it).
+    """
+    out = pathlib.Path(out_dir)
+    state = read_state(out)
+    path = chunk_path(out, chunk_id)
+    if path.exists():
+        return json.loads(path.read_text()) | {"written": False}
+    if not 0 <= chunk_id < state["num_chunks"]:
+        raise ValueError(f"chunk_id: {chunk_id} is not a chunk of {out} (0..{state['num_chunks'] - 1})")
+    dtype = jnp.dtype(state["dtype"])
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        raise ValueError(f"{out} is a float64 sweep: enable jax_enable_x64 before running its chunks")
+    chunk = state["chunk_size"]
+    _check_state(state, _state(spec, chunk, dtype.name, device_layout(chunk, **host_devices())), out)
+    _inject_fault(chunk_id)
+    indices = list(range(chunk_id * chunk, min((chunk_id + 1) * chunk, spec.num_members)))
+    start = time.perf_counter()
+    rows = run_chunk_rows(spec, indices, chunk, dtype)
+    record = {
+        "chunk": chunk_id,
+        "members": [indices[0], indices[-1] + 1],
+        "layout": state["layout"],
+        "writer": {"host": socket.gethostname(), "pid": os.getpid()},
+        "seconds": round(time.perf_counter() - start, 3),
+        "rows": rows,
+    }
+    written = _publish(path, json.dumps(record))
+    return (record if written else json.loads(path.read_text())) | {"written": written}
+
+
+def chunk_task(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
+    """:func:`run_chunk` as an executor's task in a worker process: first sets JAX up as the
+    sweep asks (float64; the compile cache of ``REGIONREACH_COMPILE_CACHE`` or the default
+    one, unless this process already chose). Returns the record without its rows."""
+    from . import compile_cache
+
+    if read_state(out_dir)["dtype"] == "float64":
+        jax.config.update("jax_enable_x64", True)
+    if jax.config.jax_compilation_cache_dir is None:
+        compile_cache.enable()
+    record = run_chunk(spec, out_dir, chunk_id)
+    return {k: v for k, v in record.items() if k != "rows"}
+
+
+def collect(spec: SweepSpec | None, out_dir) -> list[dict]:
+    """Write ``results.csv`` from a sweep folder's chunks and return its rows, or raise an
+    error naming the missing chunks. ``spec`` (optional) must be the folder's sweep."""
+    out = pathlib.Path(out_dir)
+    state = read_state(out)
+    if spec is not None and state["sweep"] != sweep_digest(spec):
+        raise ValueError(f"{out}: holds chunks of a different sweep file or base scenario")
+    missing = [c for c in range(state["num_chunks"]) if not chunk_path(out, c).exists()]
+    if missing:
+        raise ValueError(
+            f"{out}: {len(missing)} of {state['num_chunks']} chunks missing "
+            f"(chunk ids {_id_ranges(missing)}); "
+            "run the processes that own them, or the sweep again with the same --out, to finish them"
+        )
+    rows = _present_rows(out, state)
+    write_table(rows, out / "results.csv")
+    return rows
+
+
+def _present_rows(out: pathlib.Path, state: dict) -> list[dict]:
+    paths = (chunk_path(out, c) for c in range(state["num_chunks"]))
+    return [row for path in paths if path.exists() for row in json.loads(path.read_text())["rows"]]
+
+
+class _Claims:
+    """Advisory claims on chunks for processes that share a folder without a scheduler, so
+    they split the work as it goes instead of by a fixed rule (no stragglers, no holes left
+    by a dead process). Correctness never rests on them: :func:`run_chunk` publishes
+    exclusively. A claim is ``chunk_NNNNN.claim``, created exclusively, holding its host and
+    pid; see :data:`CLAIM_LEASE_S` for when a claim is taken over."""
+
+    def __init__(self, out: pathlib.Path, lease: float = CLAIM_LEASE_S):
+        self.out, self.lease = out, lease
+        self.me = {"host": socket.gethostname(), "pid": os.getpid()}
+        self.held: set[int] = set()
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.heartbeat = threading.Thread(target=self._refresh, daemon=True)
+        self.heartbeat.start()
+
+    def path(self, chunk_id: int) -> pathlib.Path:
+        return chunk_path(self.out, chunk_id).with_suffix(".claim")
+
+    def _refresh(self):
+        while not self.stop.wait(self.lease / 4):
+            with self.lock:
+                for c in self.held:
+                    self.path(c).touch()
+
+    def _stale(self, path: pathlib.Path) -> bool:
+        try:
+            holder = json.loads(path.read_text())
+            age = time.time() - path.stat().st_mtime
+        except (OSError, ValueError):  # just created (still empty) or just released
+            return False
+        if holder.get("host") == self.me["host"]:
+            if holder.get("pid") == os.getpid():  # a claim of an earlier process with our pid
+                return True
+            try:
+                os.kill(holder["pid"], 0)
+            except ProcessLookupError:
+                return True
+            except PermissionError:
+                pass
+            return False
+        return age > self.lease
+
+    def try_claim(self, chunk_id: int) -> bool:
+        path = self.path(chunk_id)
+        if path.exists() and self._stale(path):
+            grave = _unique_tmp(path)
+            try:
+                path.rename(grave)  # only one process takes a stale claim over
+                grave.unlink()
+            except FileNotFoundError:
+                return False
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return False
+        with os.fdopen(fd, "w") as fh:
+            json.dump(self.me, fh)
+        with self.lock:
+            self.held.add(chunk_id)
+        return True
+
+    def release(self, chunk_id: int):
+        with self.lock:
+            self.held.discard(chunk_id)
+        self.path(chunk_id).unlink(missing_ok=True)
+
+    def close(self):
+        self.stop.set()
+        for c in list(self.held):
+            self.release(c)
+
+
+def _run_here(spec: SweepSpec, p: Plan, chunk_ids, *, claims: bool, max_chunks, bar) -> int:
+    """Run ``chunk_ids`` in this process; with ``claims``, chunks another live process has
+    claimed are left to it, and waited for at the end (or taken over if it dies). Returns
+    how many chunks this process wrote."""
+    claimer = _Claims(p.out) if claims else None
+    todo, written = list(chunk_ids), 0
+    try:
+        while todo:
+            waiting = []
+            for c in todo:
+                if chunk_path(p.out, c).exists():
+                    bar.update(len(p.members(c)))
+                    continue
+                if max_chunks is not None and written >= max_chunks:
+                    return written
+                if claimer is not None and not claimer.try_claim(c):
+                    waiting.append(c)
+                    continue
+                try:
+                    written += run_chunk(spec, p.out, c)["written"]
+                finally:
+                    if claimer is not None:
+                        claimer.release(c)
+                bar.update(len(p.members(c)))
+            todo = waiting
+            if todo:
+                time.sleep(0.2)
+    finally:
+        if claimer is not None:
+            claimer.close()
+    return written
+
+
+def _run_on(executor, spec: SweepSpec, p: Plan, bar) -> dict[int, str]:
+    """Submit every pending chunk to ``executor``; returns the failures (chunk id -> error)."""
+    tasks = {c: spec.subset(p.members(c).start, p.members(c).stop) for c in p.pending}
+    futures = {executor.submit(chunk_task, task, p.out, c): c for c, task in tasks.items()}
+    failures = {}
+    for future in concurrent.futures.as_completed(futures):
+        c = futures[future]
+        try:
+            future.result()
+        except Exception as err:  # a worker's error or its death: the other chunks go on
+            failures[c] = f"{type(err).__name__}: {err}"
+        bar.update(len(p.members(c)))
+    return failures
+
+
+class _NoBar:
+    def update(self, n):
+        pass
+
+    def close(self):
+        pass
+
+
 def sweep(
     spec: SweepSpec,
     out_dir=None,
@@ -527,89 +984,92 @@ def sweep(
     progress: bool = False,
     max_chunks: int | None = None,
     process: tuple[int, int] | None = None,
+    executor=None,
 ) -> list[dict]:
     """Run every member of a sweep; returns the results table (one dict per member).
 
-    With ``out_dir``, each finished chunk is written to ``out_dir/chunks/`` as it completes
-    and chunks already there (from the same sweep) are skipped, so an interrupted sweep
-    resumes without losing or repeating a member; ``results.csv`` is written at the end with
-    the sweep file and the resolved base scenario beside it. ``max_chunks`` stops after that
-    many new chunks (for tests of resumption).
+    Without ``out_dir`` the chunks run here, in memory. With it, the sweep is planned there
+    (:func:`plan`), each chunk is written to ``out_dir/chunks/`` as it finishes
+    (:func:`run_chunk`), chunks already there are skipped, and ``results.csv`` is written
+    at the end (:func:`collect`) beside the sweep file and the resolved base scenario. An
+    interrupted sweep rerun with the same folder resumes without losing or repeating a
+    member. ``max_chunks`` stops after that many new chunks (for tests of resumption).
 
-    ``process = (index, count)``: this process runs chunks ``index, index + count, ...`` of a
-    sweep that ``count`` processes share through the same ``out_dir`` (a shared filesystem);
-    members are independent, so hosts never communicate. The default with ``out_dir`` is
-    ``(jax.process_index(), jax.process_count())``: after ``jax.distributed.initialize()``
-    every host takes its share. Each process returns the rows whose chunks exist when it
-    ends; whichever sees the last chunk written writes ``results.csv``.
+    Where the chunks run:
+
+    - by default, in this process. Several processes started on the same folder (a shared
+      filesystem) split the chunks as they go through claims, and each ends by writing
+      ``results.csv`` once every chunk is on disk;
+    - ``process = (index, count)``: only chunks ``index, index + count, ...``; with
+      ``count > 1`` this returns the rows on disk when it ends and writes no
+      ``results.csv``: run :func:`collect` (``regionreach sweep-collect DIR``) after all
+      processes ended (Slurm job arrays: :func:`slurm_process`);
+    - ``executor``: any ``concurrent.futures.Executor`` whose workers are fresh processes
+      (for Dask: ``client.get_executor()``; see :mod:`regionreach_jax.dask_cluster`). A
+      chunk that raises or kills its worker is named in :class:`ChunksFailed`, raised after
+      every other chunk is on disk.
     """
     dtype = jnp.dtype(dtype or jnp.result_type(float))
-    cfg = spec.base.config()
-    if cfg.uses_neighbor_list:
-        raise ValueError(
-            "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
-            f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
-        )
-    devices = len(jax.local_devices())
-    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, devices)
-    if chunk < 1:
-        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
-    starts = list(range(0, spec.num_members, chunk))
-    out = pathlib.Path(out_dir) if out_dir is not None else None
-    if process is None:
-        process = (jax.process_index(), jax.process_count()) if out is not None else (0, 1)
-    rank, ranks = process
-    if not 0 <= rank < ranks:
+    if out_dir is None:
+        if process is not None or executor is not None:
+            raise ValueError("process, executor: a sweep shared by processes needs an out_dir to meet in")
+        cfg = _check_sweepable(spec)
+        chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, len(jax.local_devices()))
+        if chunk < 1:
+            raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
+        starts = range(0, spec.num_members, chunk)
+        indices = [list(range(s, min(s + chunk, spec.num_members))) for s in starts]
+        return [row for ids in indices for row in run_chunk_rows(spec, ids, chunk, dtype)]
+    if process is not None and executor is not None:
+        raise ValueError("process and executor: give one (an executor shares the chunks out itself)")
+    spec = dataclasses.replace(spec, digest=sweep_digest(spec))  # hashed once, not per chunk
+    if process is not None and not (len(process) == 2 and 0 <= process[0] < process[1]):
         raise ValueError(f"process: expected (index, count) with 0 <= index < count, got {process}")
-    if ranks > 1 and out is None:
-        raise ValueError("process: a sweep shared by several processes needs an out_dir to meet in")
-    chunk_dir = None
-    if out is not None:
-        chunk_dir = _prepare_output(spec, out, chunk)
-    bar = None
+    devices = executor.submit(host_devices).result() if executor is not None else None
+    p = plan(spec, out_dir, chunk_size=chunk_size, dtype=dtype, devices=devices)
+    bar = _NoBar()
     if progress:
         from tqdm.auto import tqdm
 
-        share = [
-            min(chunk, spec.num_members - start)
-            for c, start in enumerate(starts)
-            if c % ranks == rank or (chunk_dir is not None and (chunk_dir / f"chunk_{c:05d}.json").exists())
-        ]
-        bar = tqdm(total=sum(share), desc="sweep", unit="member")
-    rows: list[dict] = []
-    new_chunks = 0
-    for c, start in enumerate(starts):
-        indices = list(range(start, min(start + chunk, spec.num_members)))
-        path = chunk_dir / f"chunk_{c:05d}.json" if chunk_dir else None
-        if path is not None and path.exists():
-            rows.extend(json.loads(path.read_text()))
-        elif c % ranks != rank:
-            continue  # another process's chunk
+        share = p.pending if process is None else [c for c in p.pending if c % process[1] == process[0]]
+        bar = tqdm(total=sum(len(p.members(c)) for c in share), desc="sweep", unit="member")
+    try:
+        if executor is not None:
+            failures = _run_on(executor, spec, p, bar)
+            if failures:
+                raise ChunksFailed(p.out, failures, p.num_chunks)
         else:
-            if max_chunks is not None and new_chunks >= max_chunks:
-                break
-            chunk_rows = run_chunk_rows(spec, indices, chunk, dtype)
-            if path is not None:
-                tmp = path.with_suffix(".tmp")
-                tmp.write_text(json.dumps(chunk_rows))
-                tmp.replace(path)  # atomic: a killed run never leaves half a chunk
-            rows.extend(chunk_rows)
-            new_chunks += 1
-        if bar is not None:
-            bar.update(len(indices))
-    if bar is not None:
+            share = p.pending if process is None else [c for c in p.pending if c % process[1] == process[0]]
+            _run_here(spec, p, share, claims=process is None, max_chunks=max_chunks, bar=bar)
+    finally:
         bar.close()
-    if ranks > 1:  # pick up the chunks the other processes finished meanwhile
-        done = [chunk_dir / f"chunk_{c:05d}.json" for c in range(len(starts))]
-        rows = [row for path in done if path.exists() for row in json.loads(path.read_text())]
-    if out is not None and len(rows) == spec.num_members:
-        write_table(rows, out / "results.csv")
-    return rows
+    present = [c for c in range(p.num_chunks) if chunk_path(p.out, c).exists()]
+    if (process is not None and process[1] > 1) or len(present) < p.num_chunks:
+        return _present_rows(p.out, p.state)
+    return collect(spec, p.out)
+
+
+SLURM_VARIABLES = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT")
+
+
+def slurm_process(environ=None) -> tuple[int, int]:
+    """``(index, count)`` of this Slurm job array task (``--process slurm``), from the array's
+    task id, minimum id, step and count; an error outside a job array."""
+    environ = os.environ if environ is None else environ
+    missing = [name for name in SLURM_VARIABLES if not environ.get(name)]
+    if missing:
+        raise ValueError(
+            f"--process slurm: {', '.join(missing)} not set: run it as a task of a Slurm job array "
+            "(sbatch --array=0-K ...), or give --process INDEX COUNT"
+        )
+    task, low, count = (int(environ[name]) for name in SLURM_VARIABLES)
+    step = int(environ.get("SLURM_ARRAY_TASK_STEP") or 1)
+    return (task - low) // step, count
 
 
 def _member_row(spec: SweepSpec, index: int, m: dict) -> dict:
     row = {"member": index}
-    row.update({k: _axis_cell(v[index]) for k, v in spec.axes.items()})
+    row.update({k: _axis_cell(spec.axis_value(k, index)) for k in spec.axes})
     row.update({k: m[k] for k in COLUMNS_TAIL if k not in ("event_robots", "event_fields")})
     row["event_robots"] = " ".join(map(str, m["event_robots"] or []))
     row["event_fields"] = " ".join(m["event_fields"] or [])
@@ -671,29 +1131,6 @@ def recheck_summary(rows: list[dict]) -> dict:
     return {"rechecked": rechecked, "changed": changed, "transitions": changes}
 
 
-def _prepare_output(spec: SweepSpec, out: pathlib.Path, chunk: int) -> pathlib.Path:
-    out.mkdir(parents=True, exist_ok=True)
-    recheck = json.dumps(spec.recheck, sort_keys=True)
-    fingerprint = hashlib.sha256(
-        (spec.source + spec.base.to_toml() + f"chunk={chunk}" + f"recheck={recheck}").encode()
-    ).hexdigest()
-    state = out / "sweep_state.json"
-    if state.exists():
-        previous = json.loads(state.read_text())
-        if previous.get("fingerprint") != fingerprint:
-            raise ValueError(
-                f"{out}: holds results of a different sweep (or chunk size {previous.get('chunk_size')}); "
-                "use another --out folder or the same sweep file and --chunk-size"
-            )
-    else:
-        state.write_text(json.dumps({"fingerprint": fingerprint, "chunk_size": chunk}))
-    (out / "sweep.toml").write_text(spec.source)
-    spec.base.save(out / "base_scenario.toml")
-    chunk_dir = out / "chunks"
-    chunk_dir.mkdir(exist_ok=True)
-    return chunk_dir
-
-
 def write_table(rows: list[dict], path) -> None:
     """``results.csv`` (and ``results.parquet`` when pyarrow is installed)."""
     path = pathlib.Path(path)
@@ -741,9 +1178,17 @@ def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", to
 
 __all__ = [
     "SweepSpec",
+    "Plan",
+    "ChunksFailed",
     "parse_sweep",
     "load_sweep",
     "sweep",
+    "plan",
+    "run_chunk",
+    "chunk_task",
+    "collect",
+    "read_state",
+    "slurm_process",
     "with_recheck",
     "member_scenario",
     "recheck_summary",

@@ -11,7 +11,16 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+import atexit  # noqa: E402
 import os  # noqa: E402
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+
+# Commands the tests start as processes share one compile cache, never the user's own.
+if "REGIONREACH_COMPILE_CACHE" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="regionreach-test-cache-")
+    os.environ["REGIONREACH_COMPILE_CACHE"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 import hypothesis  # noqa: E402
 import pytest  # noqa: E402

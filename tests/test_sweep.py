@@ -171,16 +171,23 @@ def test_interrupted_sweep_resumes_to_the_identical_table(mixed, mixed_rows, tmp
 
 
 def test_two_processes_share_a_sweep_through_its_folder(mixed, mixed_rows, tmp_path):
+    """Fixed shares (``process``) write no results.csv, even the last to end (that was a
+    race); ``collect`` writes it once every chunk is there, and names the missing ones."""
     out = tmp_path / "shared"
     first = sw.sweep(mixed, out, chunk_size=CHUNK, process=(0, 2))
     assert first == mixed_rows[:CHUNK] and not (out / "results.csv").exists()
+    with pytest.raises(ValueError, match=r"1 of 2 chunks missing \(chunk ids 1\)"):
+        sw.collect(mixed, out)
     second = sw.sweep(mixed, out, chunk_size=CHUNK, process=(1, 2))
-    assert second == mixed_rows
+    assert second == mixed_rows and not (out / "results.csv").exists()
+    assert sw.collect(mixed, out) == mixed_rows
     assert len((out / "results.csv").read_text().splitlines()) == 1 + mixed.num_members
     with pytest.raises(ValueError, match="out_dir"):
         sw.sweep(mixed, chunk_size=CHUNK, process=(0, 2))
     with pytest.raises(ValueError, match="index < count"):
         sw.sweep(mixed, out, chunk_size=CHUNK, process=(2, 2))
+    with pytest.raises(ValueError, match="different sweep file"):
+        sw.collect(spec(axes={"gains.eta": {"values": [1.0]}}), out)
 
 
 def test_two_host_devices_equal_one(mixed_rows, tmp_path):
