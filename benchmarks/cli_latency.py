@@ -8,6 +8,9 @@ Each repeat starts fresh processes, as a user's command does, and the repeats in
 - the whole command, ``regionreach simulate --preset paper-stabilized --quiet``;
 - the same with ``--t-final 0.03`` (compile, start-up and figures with almost no rollout).
 
+This checkout runs each with the persistent compile cache off, cold (an empty cache
+folder) and warm (the folder the cold run filled); a baseline runs without one.
+
 Reports the median and the range over repeats; float64, the CLI's default. With
 ``--baseline DIR`` (a checkout of another revision, e.g. ``git worktree add /tmp/old REV``)
 the same probes time that code too, interleaved with this checkout's, side by side.
@@ -22,6 +25,7 @@ import json
 import os
 import pathlib
 import platform
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -37,6 +41,9 @@ import json, sys, time
 t0 = time.perf_counter()
 import jax
 jax.config.update("jax_enable_x64", True)
+if sys.argv[3]:
+    from regionreach_jax import compile_cache
+    compile_cache.enable(sys.argv[3])
 import regionreach_jax as rr
 from regionreach_jax import plotting
 from regionreach_jax.simulation import control_inputs
@@ -94,18 +101,38 @@ def main(argv=None) -> dict:
             for version, checkout in versions.items():
                 env = _environment(checkout)
                 animate = "1" if args.animate and version == "this" else "0"
-                done = subprocess.run(
-                    [sys.executable, "-P", "-c", PROBE, f"{tmp}/probe", animate],
-                    check=True,
-                    capture_output=True,
-                    text=True,
-                    env=env,
-                )
-                for key, value in json.loads(done.stdout.strip().splitlines()[-1]).items():
-                    samples.setdefault((version, key), []).append(value)
-                samples.setdefault((version, "cli_30s"), []).append(_cli(env, f"{tmp}/full"))
-                short = _cli(env, f"{tmp}/short", "--t-final", "0.03")
+                caches = {"": ""} if version == "baseline" else {"": "", "[cold]": "fresh", "[warm]": "again"}
+                folder = ""
+                for label, mode in caches.items():
+                    folder = f"{tmp}/cache{repeat}" if mode else ""
+                    if mode == "fresh":
+                        shutil.rmtree(folder, ignore_errors=True)
+                    done = subprocess.run(
+                        [
+                            sys.executable,
+                            "-P",
+                            "-c",
+                            PROBE,
+                            f"{tmp}/probe",
+                            animate if not mode else "0",
+                            folder,
+                        ],
+                        check=True,
+                        capture_output=True,
+                        text=True,
+                        env=env,
+                    )
+                    for key, value in json.loads(done.stdout.strip().splitlines()[-1]).items():
+                        samples.setdefault((version, key + label), []).append(value)
+                cache = [] if version == "baseline" else ["--compile-cache", ""]
+                samples.setdefault((version, "cli_30s"), []).append(_cli(env, f"{tmp}/full", *cache))
+                short = _cli(env, f"{tmp}/short", "--t-final", "0.03", *cache)
                 samples.setdefault((version, "cli_0.03s"), []).append(short)
+                if version == "this":  # the default: the cache in the folder above, now warm
+                    warm = ["--compile-cache", folder]
+                    samples.setdefault((version, "cli_30s[warm]"), []).append(_cli(env, f"{tmp}/full", *warm))
+                    short = _cli(env, f"{tmp}/short", "--t-final", "0.03", *warm)
+                    samples.setdefault((version, "cli_0.03s[warm]"), []).append(short)
             print(f"repeat {repeat + 1}/{args.repeats} done", file=sys.stderr)
 
     rows = [
@@ -120,11 +147,11 @@ def main(argv=None) -> dict:
         for (version, key), v in samples.items()
     ]
     print(f"regionreach simulate --preset paper-stabilized (30 s, 3001 saved rows), {args.repeats} repeats")
-    print(f"{'version':<10}{'phase':<14}{'median s':>10}{'range s':>18}")
+    print(f"{'version':<10}{'phase':<20}{'median s':>10}{'range s':>18}")
     phases = list(dict.fromkeys(row["phase"] for row in rows))
     for row in sorted(rows, key=lambda r: (phases.index(r["phase"]), r["version"] != "this")):
         print(
-            f"{row['version']:<10}{row['phase']:<14}{row['median_s']:>10.2f}"
+            f"{row['version']:<10}{row['phase']:<20}{row['median_s']:>10.2f}"
             f"{row['min_s']:>9.2f} - {row['max_s']:<6.2f}"
         )
     figures = {

@@ -231,6 +231,7 @@ BENCHMARKS = (
     "integrators",
     "diffrax_comparison",
     "cli_latency",
+    "dask_sweep",
 )
 
 

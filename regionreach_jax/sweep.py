@@ -636,7 +636,9 @@ def _state(spec: SweepSpec, chunk: int, dtype_name: str, layout: dict) -> dict:
 def _check_state(previous: dict, wanted: dict, out: pathlib.Path) -> None:
     if previous.get("fingerprint") == wanted["fingerprint"]:
         return
-    if previous.get("sweep") != wanted["sweep"]:
+    if "layout" not in previous:
+        differences = ["an older version of regionreach_jax (another chunk format)"]
+    elif previous.get("sweep") != wanted["sweep"]:
         differences = ["a different sweep file or base scenario"]
     else:
         differences = [
