@@ -8,8 +8,9 @@ Each repeat starts fresh processes, as a user's command does, and the repeats in
 - the whole command, ``regionreach simulate --preset paper-stabilized --quiet``;
 - the same with ``--t-final 0.03`` (compile, start-up and figures with almost no rollout).
 
-This checkout runs each with the persistent compile cache off, cold (an empty cache
-folder) and warm (the folder the cold run filled); a baseline runs without one.
+This checkout runs the probe with the persistent compile cache off, cold (an empty cache
+folder) and warm (the folder the cold probe filled), and each command with the cache off
+and warm (after one untimed call); a baseline runs without a cache.
 
 Reports the median and the range over repeats; float64, the CLI's default. With
 ``--baseline DIR`` (a checkout of another revision, e.g. ``git worktree add /tmp/old REV``)
@@ -128,8 +129,10 @@ def main(argv=None) -> dict:
                 samples.setdefault((version, "cli_30s"), []).append(_cli(env, f"{tmp}/full", *cache))
                 short = _cli(env, f"{tmp}/short", "--t-final", "0.03", *cache)
                 samples.setdefault((version, "cli_0.03s"), []).append(short)
-                if version == "this":  # the default: the cache in the folder above, now warm
+                if version == "this":  # the default: the cache on, warm (a first call fills it)
                     warm = ["--compile-cache", folder]
+                    _cli(env, f"{tmp}/full", *warm)
+                    _cli(env, f"{tmp}/short", "--t-final", "0.03", *warm)
                     samples.setdefault((version, "cli_30s[warm]"), []).append(_cli(env, f"{tmp}/full", *warm))
                     short = _cli(env, f"{tmp}/short", "--t-final", "0.03", *warm)
                     samples.setdefault((version, "cli_0.03s[warm]"), []).append(short)

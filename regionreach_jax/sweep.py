@@ -1137,7 +1137,7 @@ def write_table(rows: list[dict], path) -> None:
     """``results.csv`` (and ``results.parquet`` when pyarrow is installed)."""
     path = pathlib.Path(path)
     columns = list(rows[0])
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # processes sharing a sweep may both write
+    tmp = _unique_tmp(path)  # processes sharing a sweep may both write
     with tmp.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
@@ -1149,7 +1149,10 @@ def write_table(rows: list[dict], path) -> None:
         import pyarrow.parquet as pq
     except ImportError:
         return
-    pq.write_table(pa.Table.from_pylist(rows), path.with_suffix(".parquet"))
+    parquet = path.with_suffix(".parquet")
+    tmp = _unique_tmp(parquet)
+    pq.write_table(pa.Table.from_pylist(rows), tmp)
+    tmp.replace(parquet)
 
 
 def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", top: int = 5) -> list[str]:
