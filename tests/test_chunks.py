@@ -240,3 +240,16 @@ def test_compile_cache_serves_a_repeated_run(tmp_path):
     )
     assert off.returncode == 0 and not (tmp_path / "home" / ".cache" / "regionreach_jax").exists()
     assert compile_cache.cache_dir("") is None
+
+
+def test_dask_is_imported_only_when_asked():
+    """The default install needs no dask: the package, its sweeps and its CLI never import it."""
+    script = (
+        "import sys, regionreach_jax, regionreach_jax.sweep, regionreach_jax.cli\n"
+        "from regionreach_jax import cli\n"
+        "cli.build_parser().parse_args(['sweep', 'f.toml', '--out', 'o'])\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
