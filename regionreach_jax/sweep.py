@@ -1029,11 +1029,11 @@ def sweep(
         raise ValueError(f"process: expected (index, count) with 0 <= index < count, got {process}")
     devices = executor.submit(host_devices).result() if executor is not None else None
     p = plan(spec, out_dir, chunk_size=chunk_size, dtype=dtype, devices=devices)
+    share = p.pending if process is None else [c for c in p.pending if c % process[1] == process[0]]
     bar = _NoBar()
     if progress:
         from tqdm.auto import tqdm
 
-        share = p.pending if process is None else [c for c in p.pending if c % process[1] == process[0]]
         bar = tqdm(total=sum(len(p.members(c)) for c in share), desc="sweep", unit="member")
     try:
         if executor is not None:
@@ -1041,7 +1041,6 @@ def sweep(
             if failures:
                 raise ChunksFailed(p.out, failures, p.num_chunks)
         else:
-            share = p.pending if process is None else [c for c in p.pending if c % process[1] == process[0]]
             _run_here(spec, p, share, claims=process is None, max_chunks=max_chunks, bar=bar)
     finally:
         bar.close()
