@@ -201,12 +201,13 @@ def make_graph(num_robots: int, edges, pin, *, dtype=None, field: str = "graph")
     senders = np.concatenate([hi, lo])
     weights = np.concatenate([w, w])
     order = np.lexsort((senders, receivers))
-    float_dtype = dtype or jnp.result_type(float)
+    float_dtype = np.dtype(dtype or jnp.result_type(float))
+    # Converted on the host: a device-side conversion compiles a program per shape.
     return Graph(
-        senders=jnp.asarray(senders[order], dtype=jnp.int32),
-        receivers=jnp.asarray(receivers[order], dtype=jnp.int32),
-        weights=jnp.asarray(weights[order], dtype=float_dtype),
-        pin=jnp.asarray(pin, dtype=float_dtype),
+        senders=jnp.asarray(senders[order].astype(np.int32)),
+        receivers=jnp.asarray(receivers[order].astype(np.int32)),
+        weights=jnp.asarray(weights[order].astype(float_dtype), dtype=float_dtype),
+        pin=jnp.asarray(np.asarray(pin, dtype=float_dtype), dtype=float_dtype),
     )
 
 

@@ -400,9 +400,15 @@ def _graph_from_resolved(data: dict, dtype=None) -> graph_lib.Graph:
     return graph_lib.make_graph(n, edges, pin, dtype=dtype, field="graph")
 
 
+def _host_array(value, dtype):
+    """``value`` as a device array of ``dtype``, converted on the host: ``jnp.asarray(v,
+    dtype)`` compiles a conversion program per shape (9 for one scenario, at every start)."""
+    return jnp.asarray(np.asarray(value, dtype=np.dtype(dtype)), dtype=dtype)
+
+
 def _per_robot(value, n, dtype):
-    arr = jnp.asarray(value, dtype=dtype)
-    return jnp.broadcast_to(arr, (n,) + arr.shape[-1:]) if arr.ndim == 1 else arr
+    arr = np.asarray(value, dtype=np.dtype(dtype))
+    return _host_array(np.broadcast_to(arr, (n,) + arr.shape[-1:]) if arr.ndim == 1 else arr, dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -490,7 +496,7 @@ class Scenario:
         size = [[c["radius"]] * 2 if c["shape"] == "circle" else c["axes"] for c in constraints]
         ref = d["region"]["reference"]
         gains = d["gains"]
-        arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+        arr = lambda v: _host_array(v, dtype)  # noqa: E731
         return Params(
             theta=_per_robot(d["robots"]["theta"], n, dtype),
             K=arr(gains["K"]),
