@@ -721,19 +721,26 @@ class Plan:
     def num_chunks(self) -> int:
         return self.state["num_chunks"]
 
-    def members(self, chunk_id: int) -> range:
-        size = self.state["chunk_size"]
-        return range(chunk_id * size, min((chunk_id + 1) * size, self.state["num_members"]))
+    def members(self, chunk_id: int) -> list[int]:
+        return _chunk_members(chunk_id, self.state["chunk_size"], self.state["num_members"])
 
 
-def _check_sweepable(spec: SweepSpec) -> Config:
+def _chunk_size(spec: SweepSpec, chunk_size: int | None, local_devices: int) -> int:
+    """The members per chunk: ``chunk_size``, or from memory; the base must be sweepable."""
     cfg = spec.base.config()
     if cfg.uses_neighbor_list:
         raise ValueError(
             "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
             f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
         )
-    return cfg
+    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, local_devices)
+    if chunk < 1:
+        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
+    return chunk
+
+
+def _chunk_members(chunk_id: int, chunk: int, num_members: int) -> list[int]:
+    return list(range(chunk_id * chunk, min((chunk_id + 1) * chunk, num_members)))
 
 
 def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None, devices: dict | None = None):
@@ -747,12 +754,9 @@ def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None,
     ``devices``: ``{"backend", "local_devices"}`` of the processes that will run the chunks
     (default: this one's, :func:`host_devices`).
     """
-    cfg = _check_sweepable(spec)
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
     devices = devices or host_devices()
-    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, devices["local_devices"])
-    if chunk < 1:
-        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
+    chunk = _chunk_size(spec, chunk_size, devices["local_devices"])
     wanted = _state(spec, chunk, dtype_name, device_layout(chunk, **devices))
     out = pathlib.Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
@@ -795,7 +799,7 @@ def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
     chunk = state["chunk_size"]
     _check_state(state, _state(spec, chunk, dtype.name, device_layout(chunk, **host_devices())), out)
     _inject_fault(chunk_id)
-    indices = list(range(chunk_id * chunk, min((chunk_id + 1) * chunk, spec.num_members)))
+    indices = _chunk_members(chunk_id, chunk, spec.num_members)
     start = time.perf_counter()
     rows = run_chunk_rows(spec, indices, chunk, dtype)
     record = {
@@ -956,7 +960,7 @@ def _run_here(spec: SweepSpec, p: Plan, chunk_ids, *, claims: bool, max_chunks, 
 
 def _run_on(executor, spec: SweepSpec, p: Plan, bar) -> dict[int, str]:
     """Submit every pending chunk to ``executor``; returns the failures (chunk id -> error)."""
-    tasks = {c: spec.subset(p.members(c).start, p.members(c).stop) for c in p.pending}
+    tasks = {c: spec.subset(p.members(c)[0], p.members(c)[-1] + 1) for c in p.pending}
     futures = {executor.submit(chunk_task, task, p.out, c): c for c, task in tasks.items()}
     failures = {}
     for future in concurrent.futures.as_completed(futures):
@@ -1015,13 +1019,10 @@ def sweep(
     if out_dir is None:
         if process is not None or executor is not None:
             raise ValueError("process, executor: a sweep shared by processes needs an out_dir to meet in")
-        cfg = _check_sweepable(spec)
-        chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, len(jax.local_devices()))
-        if chunk < 1:
-            raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
-        starts = range(0, spec.num_members, chunk)
-        indices = [list(range(s, min(s + chunk, spec.num_members))) for s in starts]
-        return [row for ids in indices for row in run_chunk_rows(spec, ids, chunk, dtype)]
+        chunk = _chunk_size(spec, chunk_size, len(jax.local_devices()))
+        chunks = range(-(-spec.num_members // chunk))
+        members = (_chunk_members(c, chunk, spec.num_members) for c in chunks)
+        return [row for ids in members for row in run_chunk_rows(spec, ids, chunk, dtype)]
     if process is not None and executor is not None:
         raise ValueError("process and executor: give one (an executor shares the chunks out itself)")
     spec = dataclasses.replace(spec, digest=sweep_digest(spec))  # hashed once, not per chunk
