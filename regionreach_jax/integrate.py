@@ -246,6 +246,14 @@ def finished(cfg: Config, carry: Carry) -> jax.Array:
     return (carry.monitors.status != RUNNING) | (carry.clock.next_save > num_blocks(cfg))
 
 
+def _largest_entry(state: State) -> jax.Array:
+    """``[*B]`` largest ``|entry|`` of the state (NaN if any entry is NaN): one reduction
+    where a check per field would be one each."""
+    batch = jnp.shape(state.alpha)[1:]
+    leaves = [jnp.abs(leaf).reshape((-1,) + batch) for leaf in jax.tree.leaves(state)]
+    return jnp.max(jnp.concatenate(leaves), axis=0)
+
+
 def _bad_entries(state: State, threshold, num_batch: int):
     """Per field ``[F, *B]``: any non-finite or too-large entry; per robot ``[N, *B]``: the same
     over all fields."""
@@ -326,6 +334,12 @@ def make_attempt(
 
     Returns:
       ``attempt(params, carry) -> carry``. A finished run's attempt is a no-op.
+
+    Layout (XLA:CPU runs a loop body one operation at a time, at a fixed cost each): the
+    common step checks the new state with one reduction and updates only the running
+    extremes; everything an event, a stop or a save needs (event times and robots, the
+    barrier's location, the diverged fields, ``inside_since``) sits behind one ``lax.cond``
+    that it skips.
     """
     vector_field = _vector_field(cfg)
     tableau = SOLVERS[cfg.integrator]
@@ -335,14 +349,14 @@ def make_attempt(
     # pair's order, not a left-point rule, sets its quadrature error), and left out of the
     # error test (so accumulating a loss never changes the steps).
     if accumulate is None:
-        field, split, join = vector_field, (lambda y: (y, None)), (lambda state, loss: state)
+        field, split, join = vector_field, (lambda y: (y, None)), (lambda y, loss: y)
     else:
 
         def field(t, y, args):
             rate, aux = vector_field(t, y[0], args)
             return (rate, accumulate(t, y[0], aux, args[0])), aux
 
-        split, join = (lambda y: y), (lambda state, loss: (state, loss))
+        split, join = (lambda y: y), (lambda y, loss: (y, loss))
 
     if tableau is None:
         solver = rk4(field, cfg.dt)
@@ -385,9 +399,8 @@ def make_attempt(
                 neighbors, state.x, state.v, cfg.dt, interaction_cutoff(params), cfg.capacity
             )
 
-        new, error, next_stage, aux = step(
-            t, join(state, carry.loss), h, (params, neighbors), carry.first_stage
-        )
+        args = (params, neighbors)
+        new, error, next_stage, aux = step(t, join(state, carry.loss), h, args, carry.first_stage)
         new, new_loss = split(new)
         if tableau is None:
             passed = jnp.ones_like(active)
@@ -398,22 +411,13 @@ def make_attempt(
             ratio = checkpoint_name(error_ratio(error, state, new, control, num_batch), _CONTROL_NAME)
             passed = ratio <= 1.0
 
-        d2, close = closest(cfg, params, new.x, neighbors)
-        field_bad, robot_bad = _bad_entries(new, params.divergence_threshold, num_batch)
-        diverged = passed & jnp.any(field_bad, axis=0)
+        d2 = closest(cfg, params, new.x, neighbors)[0]
+        # One reduction over every entry (NaN compares false, so a NaN anywhere counts).
+        largest = _largest_entry(new)
+        diverged = passed & ~(largest <= params.divergence_threshold)
         barrier = passed & ~diverged & (d2 <= params.r**2)
         event = active & (diverged | barrier)
         accept = active & passed & ~event
-
-        event_time = t_new
-        if locate_events:
-            crossing = active & barrier
-            fraction = jax.lax.cond(
-                jnp.any(crossing),
-                lambda: _locate_crossing(cfg, params, neighbors, state, new, h, crossing),
-                lambda: jnp.ones_like(h),
-            )
-            event_time = jnp.where(barrier, t + fraction * h, t_new)
 
         # Step-size control and the adaptive stops.
         attempts = clock.attempts + active.astype(jnp.int32)
@@ -438,27 +442,46 @@ def make_attempt(
             out_of_steps = active & ~event & ~reached_end & ~stall & (attempts >= control.max_steps)
 
         keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
-        new_state = jax.tree.map(keep, new, state)
         t_now = jnp.where(accept, t_new, t)
         saved = accept & lands
+        stopped = stall | out_of_steps
 
-        def inside_since():  # only at a save time (one step in save_every for RK4)
+        def bookkeeping(mon: Monitors) -> Monitors:
+            """What only an event, a stop or a save changes (each entry under its own mask)."""
             inside = all_inside(cfg, params, new.x, t_new)
             since = jnp.where(jnp.isnan(mon.inside_since), t_new, mon.inside_since)
-            return jnp.where(saved, jnp.where(inside, since, jnp.nan), mon.inside_since)
-
-        inside_since = jax.lax.cond(jnp.any(saved), inside_since, lambda: mon.inside_since)
-        stopped = stall | out_of_steps
-        status = jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status)
-        status = jnp.where(stall, STALLED, jnp.where(out_of_steps, MAX_STEPS, status)).astype(jnp.int32)
-        event_robots = jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots)
-        if tableau is not None:
-            event_robots = jax.lax.cond(
-                jnp.any(stall),
-                lambda: jnp.where(stall, _robot_errors(error, state, control, num_batch), event_robots),
-                lambda: event_robots,
+            inside_since = jnp.where(saved, jnp.where(inside, since, jnp.nan), mon.inside_since)
+            event_time = t_new
+            if locate_events:
+                crossing = event & barrier
+                fraction = jax.lax.cond(
+                    jnp.any(crossing),
+                    lambda: _locate_crossing(cfg, params, neighbors, state, new, h, crossing),
+                    lambda: jnp.ones_like(h),
+                )
+                event_time = jnp.where(barrier, t + fraction * h, t_new)
+            close = closest(cfg, params, new.x, neighbors)[1]
+            field_bad, robot_bad = _bad_entries(new, params.divergence_threshold, num_batch)
+            event_robots = jnp.where(event, jnp.where(diverged, robot_bad, close), mon.event_robots)
+            if tableau is not None:
+                event_robots = jnp.where(stall, _robot_errors(error, state, control, num_batch), event_robots)
+            status = jnp.where(event, jnp.where(diverged, DIVERGED, BARRIER_CROSSED), mon.status)
+            status = jnp.where(stall, STALLED, jnp.where(out_of_steps, MAX_STEPS, status))
+            return dataclasses.replace(
+                mon,
+                status=status.astype(jnp.int32),
+                event_step=jnp.where(event | stopped, k + 1, mon.event_step),
+                event_time=jnp.where(event, event_time, jnp.where(stopped, t_now, mon.event_time)),
+                event_step_size=jnp.where(event, h, jnp.where(stopped, h_next, mon.event_step_size)),
+                event_robots=event_robots,
+                event_fields=jnp.where(event & diverged, field_bad, mon.event_fields),
+                event_values=jnp.where(event, _field_magnitudes(new, num_batch), mon.event_values),
+                inside_since=inside_since,
             )
-        monitors = Monitors(
+
+        mon = jax.lax.cond(jnp.any(event | stopped | saved), bookkeeping, lambda m: m, mon)
+        monitors = dataclasses.replace(
+            mon,
             min_dist2=jnp.where(accept | (event & barrier), jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
             min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho, axis=0)), mon.min_rho),
             max_alpha=keep(jnp.maximum(mon.max_alpha, jnp.max(new.alpha, axis=0)), mon.max_alpha),
@@ -466,14 +489,6 @@ def make_attempt(
             max_abs_tau=jnp.where(
                 active, jnp.maximum(mon.max_abs_tau, jnp.max(jnp.abs(aux.tau), axis=(0, 1))), mon.max_abs_tau
             ),
-            status=status,
-            event_step=jnp.where(event | stopped, k + 1, mon.event_step),
-            event_time=jnp.where(event, event_time, jnp.where(stopped, t_now, mon.event_time)),
-            event_step_size=jnp.where(event, h, jnp.where(stopped, h_next, mon.event_step_size)),
-            event_robots=event_robots,
-            event_fields=jnp.where(event & diverged, field_bad, mon.event_fields),
-            event_values=jnp.where(event, _field_magnitudes(new, num_batch), mon.event_values),
-            inside_since=inside_since,
             steps_done=jnp.where(accept, k + 1, k),
         )
         # Monitors are read, never differentiated (no loss uses them): cutting their tangents
@@ -491,7 +506,7 @@ def make_attempt(
         if tableau is not None:
             first_stage = jax.tree.map(keep, next_stage, first_stage)
         loss = carry.loss if accumulate is None else jax.tree.map(keep, new_loss, carry.loss)
-        return Carry(new_state, monitors, clock, first_stage, loss, neighbors)
+        return Carry(jax.tree.map(keep, new, state), monitors, clock, first_stage, loss, neighbors)
 
     return attempt
 
@@ -504,9 +519,11 @@ def make_block(cfg: Config, **core_options):
     next save time or stopped. RK4: ``save_every`` steps; adaptive: a ``while_loop``."""
     attempt = make_attempt(cfg, **core_options)
     if not cfg.adaptive:
-        return lambda params, carry: jax.lax.fori_loop(
-            0, cfg.save_every, lambda _, c: attempt(params, c), carry
-        )
+
+        def fixed_block(params: Params, carry: Carry) -> Carry:
+            return jax.lax.fori_loop(0, cfg.save_every, lambda _, c: attempt(params, c), carry)
+
+        return fixed_block
 
     def block(params: Params, carry: Carry) -> Carry:
         target = _earliest_save(cfg, carry)
@@ -557,6 +574,7 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True):
     block = make_block(cfg)
 
     def segment(params: Params, carry: Carry):
+
         def body(carry, _):
             stopped = jnp.all(finished(cfg, carry))
             carry = jax.lax.cond(stopped, lambda c: c, lambda c: block(params, c), carry)
