@@ -28,6 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import members as members_lib
 from . import metrics
 from . import sweep as sweep_lib
 from .controller import Config, Params
@@ -300,8 +301,11 @@ def evaluate(spec: TuneSpec, values: dict, dtype, *, t_final: float | None = Non
     engine (``sweep.run_members``); ``t_final`` overrides the horizon (the 30 s check)."""
     scenario = spec.base if t_final is None else spec.base.replace(t_final=t_final)
     size = next(iter(values.values())).shape[-1]
-    members = [scenario.replace(**member_values(values, m)) for m in range(size)]
-    params = sweep_lib.stack_members([m.params(dtype) for m in members])
+    columns = {key: np.moveaxis(np.asarray(v), -1, 0) for key, v in values.items()}
+    params = members_lib.build(scenario, columns, dtype)
+    if params is None:  # a key that is not laid into one leaf: resolve each member
+        members = [scenario.replace(**member_values(values, m)) for m in range(size)]
+        params = sweep_lib.stack_members([m.params(dtype) for m in members])
     batched = sweep_lib.run_members(scenario.config(), params)
     out = []
     for m in range(size):

@@ -42,7 +42,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import graph as graph_lib
 from . import integrate, metrics
+from . import members as members_lib
 from .controller import Config, Params
 from .scenario import PRESETS, Scenario, load_scenario, preset
 
@@ -349,7 +351,31 @@ def member_scenario(spec: SweepSpec, index: int) -> Scenario:
 def member_params(spec: SweepSpec, indices, dtype) -> Params:
     """Stacked ``Params`` of the given members, laid out member-minor: every float leaf gets
     a trailing member axis ``[..., B]``; the graph's structure (``senders``, ``receivers``)
-    is shared and must be the same for every member."""
+    is shared and must be the same for every member.
+
+    Built as arrays from the axis columns (:func:`members.build`) where every axis is a
+    number laid into one leaf; otherwise one scenario is resolved per member."""
+    indices = list(indices)
+    columns = {key: [spec.axis_value(key, i) for i in indices] for key in spec.axes if key != IC_AXIS}
+    x0 = v0 = None
+    graph_from_positions = spec.base.data["graph"]["kind"] in graph_lib.POSITION_BUILDERS
+    if IC_AXIS in spec.axes and not graph_from_positions:
+        starts = {}
+        for i in indices:
+            draw = spec.axis_value(IC_AXIS, i)
+            if draw not in starts:
+                starts[draw] = perturbed_initial_conditions(spec.base, spec.ic, draw)
+        x0 = np.asarray([starts[spec.axis_value(IC_AXIS, i)][0] for i in indices])
+        v0 = np.asarray([starts[spec.axis_value(IC_AXIS, i)][1] for i in indices])
+    if IC_AXIS not in spec.axes or not graph_from_positions:
+        built = members_lib.build(spec.base, columns, dtype, x0=x0, v0=v0, members=indices)
+        if built is not None:
+            return built
+    return _resolved_member_params(spec, indices, dtype)
+
+
+def _resolved_member_params(spec: SweepSpec, indices, dtype) -> Params:
+    """:func:`member_params` by resolving each member's scenario (any axis)."""
     cfg = spec.base.config()
     stacked = []
     for i in indices:
@@ -384,10 +410,29 @@ def select_member(params: Params, index: int) -> Params:
 
 
 MEMBER_BLOCK = 32
-"""Members one core steps together. Per member, a member-minor step costs least from about
-16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
+"""Members one CPU core steps together. Per member, a member-minor step costs least from
+about 16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
 block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays in the
 core's caches. Larger device batches run as a loop over blocks."""
+
+MEMBER_BLOCKS = {"cpu": MEMBER_BLOCK}
+"""Member block per backend. A backend not named here (a GPU) steps a device's whole share
+of a chunk as one block: its cost is per kernel launch, and a loop over blocks only
+multiplies the launches. ``REGIONREACH_MEMBER_BLOCK=K`` overrides it (recorded in the
+sweep's device layout, so a folder is never continued with another block)."""
+
+
+def member_block(per_device: int, backend: str | None = None) -> int:
+    """Members stepped together on one device of ``backend`` (default: JAX's), at most
+    ``per_device``."""
+    override = os.environ.get("REGIONREACH_MEMBER_BLOCK", "")
+    if override:
+        if not override.isdigit() or int(override) < 1:
+            raise ValueError(f"REGIONREACH_MEMBER_BLOCK: expected a positive integer, got {override!r}")
+        block = int(override)
+    else:
+        block = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
+    return max(1, min(block, per_device))
 
 
 def _is_member_leaf(leaf) -> bool:
@@ -453,7 +498,7 @@ def run_members(
     params: Params,
     *,
     segments: int = 10,
-    block_size: int = MEMBER_BLOCK,
+    block_size: int | None = None,
     stiffness: bool = False,
     active: int | None = None,
 ) -> dict:
@@ -461,7 +506,8 @@ def run_members(
 
     The physics is written for trailing ensemble axes, so this is the single-run code with
     wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Members are split
-    evenly over the local devices and stepped ``block_size`` at a time (padded with copies of
+    evenly over the local devices and stepped ``block_size`` at a time (default
+    :func:`member_block`: 32 on a CPU, a device's whole share elsewhere; padded with copies of
     the last member where the count does not divide). Stopped members are frozen; a block
     whose members have all stopped skips its remaining steps, and the host stops stepping
     once every member has stopped.
@@ -481,7 +527,7 @@ def run_members(
     batch = jax.tree.leaves(params)[-1].shape[-1]
     devices = jax.local_devices()[:batch]  # fewer members than devices: one each
     per_device = -(-batch // len(devices))
-    block = min(block_size, per_device)
+    block = min(block_size, per_device) if block_size else member_block(per_device)
     per_device = -(-per_device // block) * block
     mesh = jax.sharding.Mesh(np.array(devices), ("members",))
     params = _pad_members(params, per_device * len(devices))
@@ -513,15 +559,33 @@ def metric_rows(batched: dict, dt: float) -> list[dict]:
     return [metrics.to_python({k: v[..., i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
 
 
-def default_chunk_size(num_members: int, num_robots: int, num_devices: int) -> int:
-    """Members per chunk from a memory budget: no trajectories are kept, so a member costs
-    its carry and the vmapped intermediates (all-pairs arrays of ``N^2``); cap at 1024."""
+CHUNK_CAPS = {"cpu": 1024}
+"""Most members per chunk per backend (others: 16,384): a chunk is the unit saved to disk and
+resumed, and on a CPU 1,024 members already take seconds to minutes per chunk."""
+
+
+def _memory_budget(backend: str) -> int:
+    """Bytes a chunk may use: the device's memory on an accelerator, free host RAM on a CPU."""
+    if backend != "cpu":
+        stats = jax.local_devices()[0].memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"])
     try:
-        available = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
     except (ValueError, OSError):
-        available = 4 << 30
+        return 4 << 30
+
+
+def default_chunk_size(
+    num_members: int, num_robots: int, num_devices: int, backend: str | None = None
+) -> int:
+    """Members per chunk from a memory budget (:func:`_memory_budget`): no trajectories are
+    kept, so a member costs its carry and the vmapped intermediates (all-pairs arrays of
+    ``N^2``); capped per backend (:data:`CHUNK_CAPS`)."""
+    backend = backend or jax.default_backend()
     per_member = 64 * 8 * (num_robots**2 + 64 * num_robots)  # generous bytes estimate
-    size = int(min(1024, max(num_devices, 0.25 * available / per_member), num_members))
+    cap = CHUNK_CAPS.get(backend, 16_384)
+    size = int(min(cap, max(num_devices, 0.25 * _memory_budget(backend) / per_member), num_members))
     return max(num_devices, size - size % num_devices)
 
 
@@ -594,7 +658,11 @@ def device_layout(chunk: int, backend: str, local_devices: int) -> dict:
     devices: the width of the member blocks one device steps together (what changes the
     compiled program, and so the last digit of some results)."""
     per_device = -(-chunk // min(local_devices, chunk))
-    return {"backend": backend, "local_devices": local_devices, "member_block": min(MEMBER_BLOCK, per_device)}
+    return {
+        "backend": backend,
+        "local_devices": local_devices,
+        "member_block": member_block(per_device, backend),
+    }
 
 
 def _hash(text: str) -> str:
@@ -725,7 +793,9 @@ class Plan:
         return _chunk_members(chunk_id, self.state["chunk_size"], self.state["num_members"])
 
 
-def _chunk_size(spec: SweepSpec, chunk_size: int | None, local_devices: int) -> int:
+def _chunk_size(
+    spec: SweepSpec, chunk_size: int | None, local_devices: int, backend: str | None = None
+) -> int:
     """The members per chunk: ``chunk_size``, or from memory; the base must be sweepable."""
     cfg = spec.base.config()
     if cfg.uses_neighbor_list:
@@ -733,7 +803,7 @@ def _chunk_size(spec: SweepSpec, chunk_size: int | None, local_devices: int) -> 
             "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
             f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
         )
-    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, local_devices)
+    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, local_devices, backend)
     if chunk < 1:
         raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
     return chunk
@@ -756,7 +826,7 @@ def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None,
     """
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
     devices = devices or host_devices()
-    chunk = _chunk_size(spec, chunk_size, devices["local_devices"])
+    chunk = _chunk_size(spec, chunk_size, devices["local_devices"], devices["backend"])
     wanted = _state(spec, chunk, dtype_name, device_layout(chunk, **devices))
     out = pathlib.Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
@@ -1118,7 +1188,7 @@ def _recheck_batch(chunk: int) -> int:
     """Members per recheck batch: a whole number of member blocks on every device (one
     compile for every recheck of a sweep), at most the chunk size."""
     devices = len(jax.local_devices())
-    return min(chunk, devices * MEMBER_BLOCK)
+    return min(chunk, devices * member_block(-(-chunk // devices)))
 
 
 def recheck_summary(rows: list[dict]) -> dict:
