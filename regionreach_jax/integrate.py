@@ -44,7 +44,7 @@ from jax.ad_checkpoint import checkpoint_name
 from . import collision, regions
 from . import neighbors as nbr
 from .controller import STATE_FIELDS, Aux, Config, Params, State, closed_loop, initial_state
-from .solvers import SOLVERS, StepControl, embedded_step, error_ratio, next_step_size, rk4
+from .solvers import SOLVERS, StepControl, embedded_step, error_ratio, interpolate, next_step_size, rk4
 
 RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS, INCOMPLETE = 0, 1, 2, 3, 4, 5
 STATUS_NAMES = {
@@ -287,6 +287,24 @@ def _robot_errors(error: State, y: State, control: StepControl, num_batch: int):
     return worst >= jnp.max(worst, axis=0) * 0.5
 
 
+_GOLDEN_ITERATIONS = 40  # golden-section shrinks [0, 1] by 0.618 per iteration: 4e-9 of a step
+
+
+def _interior_minimum(d2_at, like):
+    """Smallest ``d2_at(θ)`` for ``θ`` in ``[0, 1]`` by golden-section search, per member
+    (``like``: a ``[*B]`` array for the shapes)."""
+    ratio = (5**0.5 - 1) / 2
+
+    def shrink(_, bounds):
+        lo, hi = bounds
+        a, b = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+        left = d2_at(a) <= d2_at(b)
+        return jnp.where(left, lo, a), jnp.where(left, b, hi)
+
+    lo, hi = jax.lax.fori_loop(0, _GOLDEN_ITERATIONS, shrink, (jnp.zeros_like(like), jnp.ones_like(like)))
+    return d2_at(0.5 * (lo + hi))
+
+
 def _hermite(x0, v0, x1, v1, h, s):
     """Cubic Hermite interpolant of the positions at fraction ``s`` of a step (``ẋ = v``)."""
     s2, s3 = s * s, s * s * s
@@ -321,6 +339,7 @@ def make_attempt(
     accumulate: Callable | None = None,
     locate_events: bool = True,
     step_wrapper: Callable | None = None,
+    dense_output: bool = False,
 ):
     """The core: one guarded step attempt for a run or every member of an ensemble.
 
@@ -331,9 +350,14 @@ def make_attempt(
       locate_events: locate a barrier crossing inside its step (a few extra pair scans on
         the rare step that crosses; the tuner, which only needs the stop, turns it off).
       step_wrapper: wraps the solver's step function (the tuner's non-finite-safe backward).
+      dense_output: also return what the adaptive pair's interpolant needs (see below).
 
     Returns:
-      ``attempt(params, carry) -> carry``. A finished run's attempt is a no-op.
+      ``attempt(params, carry) -> carry``. A finished run's attempt is a no-op. An adaptive
+      step is shortened only to land on ``t_final``, never on a save time: what a save needs
+      inside a step comes from the pair's continuous extension
+      (:func:`~regionreach_jax.solvers.interpolate`). With ``dense_output``,
+      ``(carry, (t, h, state, stages))`` of the attempt (for the saved rows).
 
     Layout (XLA:CPU runs a loop body one operation at a time, at a fixed cost each): the
     common step checks the new state with one reduction and updates only the running
@@ -363,7 +387,7 @@ def make_attempt(
 
         def raw_step(t, y, h, args, first_stage):
             y_new, aux = solver(t, y, args)
-            return y_new, None, None, aux
+            return y_new, None, None, aux, None
 
     else:
         solver = embedded_step(tableau, field)
@@ -371,12 +395,16 @@ def make_attempt(
         def raw_step(t, y, h, args, first_stage):
             rate, aux = first_stage
             k1 = rate if accumulate is None else (rate, accumulate(t, y[0], aux, args[0]))
-            y_new, error, k_last, aux_last = solver(t, y, h, args, k1)
-            return y_new, split(error)[0], (split(k_last)[0], aux_last), aux
+            y_new, error, k_last, aux_last, ks = solver(t, y, h, args, k1)
+            return y_new, split(error)[0], (split(k_last)[0], aux_last), aux, tuple(split(k)[0] for k in ks)
 
     step = step_wrapper(raw_step) if step_wrapper is not None else raw_step
 
-    def attempt(params: Params, carry: Carry) -> Carry:
+    def save_time(index, dtype):
+        """Time of save ``index`` (``[*B]`` or ``[]`` ints): ``min(j save_every, num_steps) dt``."""
+        return jnp.minimum(index * cfg.save_every, cfg.num_steps).astype(dtype) * cfg.dt
+
+    def attempt(params: Params, carry: Carry):
         state, mon, clock, neighbors = carry.state, carry.monitors, carry.clock, carry.neighbors
         num_batch = len(batch_shape(params))
         dtype = state.x.dtype
@@ -390,17 +418,17 @@ def make_attempt(
             lands = (k + 1) == save_step
         else:
             t = clock.t
-            t_save = save_step.astype(dtype) * cfg.dt
-            lands = t + clock.h >= t_save
-            h = jnp.where(lands, t_save - t, clock.h)
-            t_new = jnp.where(lands, t_save, t + h)
+            t_end = save_time(last_save, dtype)
+            lands = t + clock.h >= t_end
+            h = jnp.where(lands, t_end - t, clock.h)
+            t_new = jnp.where(lands, t_end, t + h)
         if neighbors is not None:
             neighbors = nbr.update(
                 neighbors, state.x, state.v, cfg.dt, interaction_cutoff(params), cfg.capacity
             )
 
         args = (params, neighbors)
-        new, error, next_stage, aux = step(t, join(state, carry.loss), h, args, carry.first_stage)
+        new, error, next_stage, aux, stages = step(t, join(state, carry.loss), h, args, carry.first_stage)
         new, new_loss = split(new)
         if tableau is None:
             passed = jnp.ones_like(active)
@@ -433,24 +461,47 @@ def make_attempt(
             h_ctrl, prev_ratio = next_step_size(
                 control, tableau.order, h, jax.lax.stop_gradient(ratio), clock.prev_ratio, accept
             )
-            # A step clamped to land on a save time says nothing about the step after it.
-            h_next = jnp.where(accept & lands, jnp.maximum(h_ctrl, clock.h), h_ctrl)
-            h_next = jnp.where(active, h_next, clock.h)
+            h_next = jnp.where(active, h_ctrl, clock.h)
             prev_ratio = jnp.where(active, prev_ratio, clock.prev_ratio)
-            reached_end = accept & lands & (clock.next_save == last_save)
+            reached_end = accept & lands
             stall = active & ~event & ~reached_end & (h_next < control.dt_min)
             out_of_steps = active & ~event & ~reached_end & ~stall & (attempts >= control.max_steps)
 
         keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         t_now = jnp.where(accept, t_new, t)
-        saved = accept & lands
+        if tableau is None:
+            next_save = clock.next_save + (accept & lands).astype(jnp.int32)
+        else:  # every save time the accepted step reached (several, for a long step)
+            crossed = jnp.floor(t_new / (cfg.save_every * cfg.dt)).astype(jnp.int32)
+            # The quotient may round either way across a save time: settle on the times themselves.
+            crossed = jnp.where(save_time(crossed, dtype) > t_new, crossed - 1, crossed)
+            crossed = jnp.where(save_time(crossed + 1, dtype) <= t_new, crossed + 1, crossed)
+            crossed = jnp.where(reached_end, last_save, jnp.minimum(crossed, last_save))
+            next_save = jnp.where(accept, jnp.maximum(clock.next_save, crossed + 1), clock.next_save)
+        saved = next_save > clock.next_save
         stopped = stall | out_of_steps
+
+        def inside_at_saves(since):
+            """``inside_since`` through the save times the step reached, in order."""
+            if tableau is None:
+                inside = all_inside(cfg, params, new.x, t_new)
+                started = jnp.where(jnp.isnan(since), t_new, since)
+                return jnp.where(saved, jnp.where(inside, started, jnp.nan), since)
+
+            def one(j, since):
+                t_j = save_time(j, dtype)
+                theta = jnp.where(h > 0, jnp.clip((t_j - t) / jnp.where(h > 0, h, 1.0), 0.0, 1.0), 1.0)
+                x = interpolate(tableau, state, h, stages, theta).x
+                inside = all_inside(cfg, params, x, t_j)
+                started = jnp.where(jnp.isnan(since), t_j, since)
+                reached = (j >= clock.next_save) & (j < next_save)
+                return jnp.where(reached, jnp.where(inside, started, jnp.nan), since)
+
+            return jax.lax.fori_loop(jnp.min(clock.next_save), jnp.max(next_save), one, since)
 
         def bookkeeping(mon: Monitors) -> Monitors:
             """What only an event, a stop or a save changes (each entry under its own mask)."""
-            inside = all_inside(cfg, params, new.x, t_new)
-            since = jnp.where(jnp.isnan(mon.inside_since), t_new, mon.inside_since)
-            inside_since = jnp.where(saved, jnp.where(inside, since, jnp.nan), mon.inside_since)
+            inside_since = inside_at_saves(mon.inside_since)
             event_time = t_new
             if locate_events:
                 crossing = event & barrier
@@ -480,9 +531,28 @@ def make_attempt(
             )
 
         mon = jax.lax.cond(jnp.any(event | stopped | saved), bookkeeping, lambda m: m, mon)
+        step_d2 = d2
+        if tableau is not None:
+            # An adaptive step can be long: a close approach inside it would be missed at its
+            # ends, and where it falls would depend on the steps taken. Look at the middle
+            # too; where the distance dips inside, find the minimum on the interpolant.
+            positions = lambda theta: interpolate(tableau, state, h, stages, theta).x  # noqa: E731
+            d2_start = closest(cfg, params, state.x, neighbors)[0]
+            d2_mid = closest(cfg, params, positions(0.5 * jnp.ones_like(h)), neighbors)[0]
+            dips = accept & (d2_mid < d2_start) & (d2_mid < d2)
+            inner = jax.lax.cond(
+                jnp.any(dips),
+                lambda: _interior_minimum(lambda th: closest(cfg, params, positions(th), neighbors)[0], h),
+                lambda: d2_mid,
+            )
+            step_d2 = jnp.minimum(d2, jnp.where(dips, jnp.minimum(inner, d2_mid), d2_mid))
         monitors = dataclasses.replace(
             mon,
-            min_dist2=jnp.where(accept | (event & barrier), jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
+            min_dist2=jnp.where(
+                accept,
+                jnp.minimum(mon.min_dist2, step_d2),
+                jnp.where(event & barrier, jnp.minimum(mon.min_dist2, d2), mon.min_dist2),
+            ),
             min_rho=jnp.where(active, jnp.minimum(mon.min_rho, jnp.min(aux.rho, axis=0)), mon.min_rho),
             max_alpha=keep(jnp.maximum(mon.max_alpha, jnp.max(new.alpha, axis=0)), mon.max_alpha),
             max_beta=keep(jnp.maximum(mon.max_beta, jnp.max(new.beta, axis=0)), mon.max_beta),
@@ -498,7 +568,7 @@ def make_attempt(
             t=jnp.where(active, t_now, clock.t),
             h=h_next,
             prev_ratio=prev_ratio,
-            next_save=clock.next_save + saved.astype(jnp.int32),
+            next_save=next_save,
             attempts=attempts,
             rejected=clock.rejected + (active & ~passed).astype(jnp.int32),
         )
@@ -506,7 +576,8 @@ def make_attempt(
         if tableau is not None:
             first_stage = jax.tree.map(keep, next_stage, first_stage)
         loss = carry.loss if accumulate is None else jax.tree.map(keep, new_loss, carry.loss)
-        return Carry(jax.tree.map(keep, new, state), monitors, clock, first_stage, loss, neighbors)
+        carry = Carry(jax.tree.map(keep, new, state), monitors, clock, first_stage, loss, neighbors)
+        return (carry, (t, h, state, stages)) if dense_output else carry
 
     return attempt
 
@@ -546,9 +617,13 @@ def saved_row(cfg: Config, params: Params, carry: Carry) -> dict:
 
     ``tau`` costs one vector-field evaluation per saved row (one in ``save_every`` steps'
     four or more); carrying it spares the figures a compile and a pass over the rows."""
-    row = {name: getattr(carry.state, name) for name in STATE_FIELDS}
-    row["t"] = carry.clock.t
-    row["tau"] = closed_loop(cfg)(carry.clock.t, carry.state, params, carry.neighbors)[1].tau
+    return _row(cfg, params, carry.clock.t, carry.state, carry.neighbors)
+
+
+def _row(cfg: Config, params: Params, t, state: State, neighbors) -> dict:
+    row = {name: getattr(state, name) for name in STATE_FIELDS}
+    row["t"] = t
+    row["tau"] = closed_loop(cfg)(t, state, params, neighbors)[1].tau
     return row
 
 
@@ -565,9 +640,10 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True):
     member of a member-minor ensemble) has stopped; until then stopped members step as
     no-ops (under ``vmap`` the cond becomes a select, which is still correct).
     Adaptive: one ``while_loop`` of attempts until every run has passed the segment's last
-    save time or stopped, each save written into a row buffer as it lands (a loop per save
-    time would cost more in control flow than the steps themselves). Rows after a stop
-    repeat the frozen state, as RK4's do.
+    save time or stopped; steps are not shortened to land on save times: each save time a
+    step passes is written into a row buffer from the pair's interpolant. The buffer holds
+    :func:`spill` rows past the segment (where its last step ends); the saves ``first ..
+    next_save - 1`` are the valid ones. Rows after a stop repeat the frozen state, as RK4's do.
     """
     if cfg.adaptive:
         return _adaptive_segment(cfg, blocks, save=save)
@@ -585,8 +661,18 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True):
     return segment
 
 
+def spill(cfg: Config) -> int:
+    """Rows an adaptive segment holds past its ``blocks`` save times: its last step, which may
+    be as long as ``dt_max``, can pass that many more (0 for RK4, which lands on each)."""
+    if not cfg.adaptive:
+        return 0
+    return min(num_blocks(cfg), int(cfg.control.dt_max / (cfg.save_every * cfg.dt)) + 1)
+
+
 def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
-    attempt = make_attempt(cfg)
+    attempt = make_attempt(cfg, dense_output=save)
+    tableau = SOLVERS[cfg.integrator]
+    size = blocks + spill(cfg)
 
     def segment(params: Params, carry: Carry):
         first = _earliest_save(cfg, carry)
@@ -601,26 +687,30 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
         def write(rows, index, row):
             return jax.tree.map(lambda buf, v: buf.at[index].set(v), rows, row)
 
-        def body(loop):  # save=True is for single runs: `landed` is one flag, a real cond
+        def body(loop):  # save=True is for single runs: the flags are scalars, a real cond
             c, rows = loop
             before = c.clock.next_save
-            c = attempt(params, c)
-            landed = jnp.all(c.clock.next_save > before)
-            rows = jax.lax.cond(
-                landed,
-                lambda r: write(r, jnp.max(before) - first, saved_row(cfg, params, c)),
-                lambda r: r,
-                rows,
-            )
+            c, (t0, h, y0, stages) = attempt(params, c)
+
+            def write_saves(rows):
+                def one(j, rows):  # each save time the step passed, on the pair's interpolant
+                    t_j = jnp.minimum(j * cfg.save_every, cfg.num_steps).astype(t0.dtype) * cfg.dt
+                    theta = jnp.where(h > 0, jnp.clip((t_j - t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0), 1.0)
+                    state = interpolate(tableau, y0, h, stages, theta)
+                    return write(rows, j - first, _row(cfg, params, t_j, state, c.neighbors))
+
+                return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
+
+            rows = jax.lax.cond(jnp.all(c.clock.next_save > before), write_saves, lambda r: r, rows)
             return c, rows
 
         shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
-        empty = jax.tree.map(lambda v: jnp.zeros((blocks,) + v.shape, v.dtype), shapes)
+        empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
         carry, rows = jax.lax.while_loop(lambda loop: pending(loop[0]), body, (carry, empty))
-        filled = jnp.arange(blocks) < carry.clock.next_save - first
+        filled = jnp.arange(size) < carry.clock.next_save - first
         last = saved_row(cfg, params, carry)
         rows = jax.tree.map(
-            lambda buf, v: jnp.where(filled.reshape((blocks,) + (1,) * v.ndim), buf, v[None]), rows, last
+            lambda buf, v: jnp.where(filled.reshape((size,) + (1,) * v.ndim), buf, v[None]), rows, last
         )
         return carry, rows
 
@@ -652,6 +742,7 @@ def rollout(cfg: Config, params: Params, *, save: bool = True):
     carry0 = init_carry(cfg, params)
     carry, rows = make_segment(cfg, num_blocks(cfg), save=save)(params, carry0)
     if save:
+        rows = jax.tree.map(lambda r: r[: num_blocks(cfg)], rows)
         first = saved_row(cfg, params, carry0)
         rows = jax.tree.map(lambda a, b: jnp.concatenate([a[None], b]), first, rows)
     return carry, rows

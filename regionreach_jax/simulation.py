@@ -118,8 +118,11 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
             cfg = scenario.config(capacity=cfg.capacity.grown())
             start = integrate.rebuild_neighbors(params, start, cfg=cfg)
             carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks)
-        rows.append(jax.tree.map(np.asarray, seg_rows))
         status = int(carry.monitors.status)
+        if status == integrate.RUNNING:  # an adaptive segment's rows may run past it: keep the saves
+            valid = int(carry.clock.next_save) - int(start.clock.next_save)
+            seg_rows = jax.tree.map(lambda r, valid=valid: r[:valid], seg_rows)
+        rows.append(jax.tree.map(np.asarray, seg_rows))
         now = float(carry.clock.t)
         if bar is not None:
             bar.update(now - done_time)

@@ -17,6 +17,8 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from numpy.polynomial import Polynomial
 
 
 def rk4(vector_field, dt):
@@ -59,6 +61,8 @@ class Tableau:
       c: ``[s]`` stage times.   a: rows 2..s-1 of the lower-triangular matrix.
       b: ``[s-1]`` solution weights.   b_error: ``[s]`` ``b - b_hat`` (the error estimate).
       order: order of the error estimate plus one (5 for a 5(4) pair; the controller's ``q``).
+      dense: ``[s][4]`` the pair's continuous extension: ``y(t + θh) = y + h Σ_i b_i(θ) k_i``
+        with ``b_i(θ) = Σ_p dense[i][p - 1] θ^p`` (``b_i(1) = b_i``); see :func:`interpolate`.
     """
 
     name: str
@@ -67,6 +71,7 @@ class Tableau:
     b: tuple[float, ...]
     b_error: tuple[float, ...]
     order: int
+    dense: tuple[tuple[float, ...], ...] = ()
 
 
 # Tsitouras, "Runge-Kutta pairs of order 5(4) satisfying only the first column simplifying
@@ -88,6 +93,31 @@ _TSIT5_B_HAT = (
     1.866628418170587,
     1.0 / 66.0,
 )
+
+
+def _tsit5_dense() -> tuple[tuple[float, ...], ...]:
+    """The free 4th-order interpolant of Tsitouras (2011), his ``b_i(θ)`` in the paper's
+    factored form, expanded to powers ``θ^1..θ^4``."""
+    theta = Polynomial((0.0, 1.0))
+    quadratic = lambda c0, c1: Polynomial((c0, c1, 1.0))  # noqa: E731
+    root = lambda x: theta - x  # noqa: E731
+    polys = [
+        -1.0530884977290216
+        * theta
+        * root(1.3299890189751412)
+        * quadratic(0.7139816917074209, -1.4364028541716351),
+        0.1017 * theta**2 * quadratic(1.2949852507374631, -2.1966568338249754),
+        2.490627285651252793 * theta**2 * quadratic(1.57803468208092486, -2.38535645472061657),
+        -16.54810288924490272 * theta**2 * root(1.21712927295533244) * root(0.61620406037800089),
+        47.37952196281928122 * theta**2 * root(1.203071208372362603) * root(0.658047292653547382),
+        -34.87065786149660974 * theta**2 * root(1.2) * root(2.0 / 3.0),
+        2.5 * theta**2 * root(1.0) * root(0.6),
+    ]
+    rows = [np.pad(p.coef, (0, 5 - len(p.coef)))[1:5] for p in polys]
+    rows[0][0] = 1.0  # b_1'(0) = 1 exactly (the product of the rounded factors gives 1 - 4e-17)
+    return tuple(tuple(float(c) for c in row) for row in rows)
+
+
 TSIT5 = Tableau(
     name="tsit5",
     c=(0.0, 0.161, 0.327, 0.9, 0.9800255409045097, 1.0, 1.0),
@@ -107,11 +137,41 @@ TSIT5 = Tableau(
     b=_TSIT5_B,
     b_error=tuple(b - bh for b, bh in zip(_TSIT5_B + (0.0,), _TSIT5_B_HAT)),
     order=5,
+    dense=_tsit5_dense(),
 )
 
 # Dormand & Prince, "A family of embedded Runge-Kutta formulae", J. Comput. Appl. Math. 6 (1980).
 _DOPRI5_B = (35 / 384, 0.0, 500 / 1113, 125 / 192, -2187 / 6784, 11 / 84)
 _DOPRI5_B_HAT = (5179 / 57600, 0.0, 7571 / 16695, 393 / 640, -92097 / 339200, 187 / 2100, 1 / 40)
+# Shampine's (1986) continuous extension of DOPRI5, as in Hairer, Nørsett & Wanner I, II.6
+# (dense output of DOPRI5): y(θ) = y0 + θ r2 + θ(1-θ) r3 + θ²(1-θ) r4 + θ²(1-θ)² r5 with
+# r2 = y1 - y0, r3 = h k1 - r2, r4 = 2 r2 - h k1 - h k7 and r5 = h Σ d_i k_i.
+_DOPRI5_D = (
+    -12715105075 / 11282082432,
+    0.0,
+    87487479700 / 32700410799,
+    -10690763975 / 1880347072,
+    701980252875 / 199316789632,
+    -1453857185 / 822651844,
+    69997945 / 29380423,
+)
+
+
+def _dopri5_dense() -> tuple[tuple[float, ...], ...]:
+    theta = Polynomial((0.0, 1.0))
+    rows = []
+    for i, (b, d) in enumerate(zip(_DOPRI5_B + (0.0,), _DOPRI5_D)):
+        first, last = float(i == 0), float(i == 6)
+        poly = (
+            b * theta
+            + (first - b) * theta * (1 - theta)
+            + (2 * b - first - last) * theta**2 * (1 - theta)
+            + d * theta**2 * (1 - theta) ** 2
+        )
+        rows.append(tuple(float(c) for c in np.pad(poly.coef, (0, 5 - len(poly.coef)))[1:5]))
+    return tuple(rows)
+
+
 DOPRI5 = Tableau(
     name="dopri5",
     c=(0.0, 1 / 5, 3 / 10, 4 / 5, 8 / 9, 1.0, 1.0),
@@ -125,6 +185,7 @@ DOPRI5 = Tableau(
     b=_DOPRI5_B,
     b_error=tuple(b - bh for b, bh in zip(_DOPRI5_B + (0.0,), _DOPRI5_B_HAT)),
     order=5,
+    dense=_dopri5_dense(),
 )
 
 SOLVERS = {"rk4": None, "tsit5": TSIT5, "dopri5": DOPRI5}
@@ -149,9 +210,10 @@ def embedded_step(tableau: Tableau, vector_field):
     """One step of an FSAL pair.
 
     Returns:
-      ``step(t, y, h, args, k1) -> (y_new, error, k_last, aux_last)``: the solution, the
-      error estimate (a :class:`State`-shaped pytree), and the last stage's rate and aux at
-      ``(t + h, y_new)``, which are the next step's ``k1`` once it is accepted.
+      ``step(t, y, h, args, k1) -> (y_new, error, k_last, aux_last, ks)``: the solution, the
+      error estimate (a :class:`State`-shaped pytree), the last stage's rate and aux at
+      ``(t + h, y_new)``, which are the next step's ``k1`` once it is accepted, and every
+      stage's rate (for :func:`interpolate`).
     """
 
     def step(t, y, h, args, k1):
@@ -164,9 +226,22 @@ def embedded_step(tableau: Tableau, vector_field):
         ks.append(k_last)
         zero = jax.tree.map(jnp.zeros_like, y)
         error = _combine(zero, h, tableau.b_error, ks)
-        return y_new, error, k_last, aux_last
+        return y_new, error, k_last, aux_last, tuple(ks)
 
     return step
+
+
+def interpolate(tableau: Tableau, y, h, ks, theta):
+    """The pair's continuous extension inside a step: the state at ``t + θ h`` (``θ`` in
+    ``[0, 1]``, ``[*B]`` like ``h``) from the step's start ``y`` and stages ``ks``; 4th
+    order for both pairs, equal to the step's ``y_new`` at ``θ = 1``."""
+    powers = [theta, theta * theta, theta * theta * theta, theta * theta * theta * theta]
+    weights = [sum(c * p for c, p in zip(row, powers)) for row in tableau.dense]
+
+    def leaf(yi, *ki):
+        return yi + h * sum(w * k for w, k in zip(weights, ki))
+
+    return jax.tree.map(leaf, y, *ks)
 
 
 # ----------------------------------------------------------------------------- step-size control
