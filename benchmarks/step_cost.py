@@ -222,7 +222,7 @@ def main(argv=None) -> dict:
     print(f"float64, {os.cpu_count()} cores; median [min-max] of {args.repeats} interleaved repeats")
     print(
         f"{'kind':<11}{'B':>6}{'checkout':>10}{'instr':>7}{'fusion':>7}{'copy':>6}"
-        f"{'us/step':>24}{'member-steps/s':>28}{'floor ns/robot-step':>21}"
+        f"{'us/step':>27}{'member-steps/s':>30}{'floor ns/robot-step':>21}"
     )
     for r in rows:
         counts = "".join(
@@ -232,7 +232,7 @@ def main(argv=None) -> dict:
         floor = r["floor_ns_per_robot_step"]
         print(
             f"{r['kind']:<11}{r['members']:>6}{r['checkout']:>10}{counts}"
-            f"{_with_spread(r, 'us_per_step', '.1f'):>24}{_with_spread(r, 'member_steps_per_s', '.3g'):>28}"
+            f"{_with_spread(r, 'us_per_step', '.1f'):>27}{_with_spread(r, 'member_steps_per_s', '.3g'):>30}"
             f"{'-' if floor is None else format(floor, '.2f'):>21}"
         )
     if args.baseline:
