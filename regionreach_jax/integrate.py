@@ -287,6 +287,14 @@ def _robot_errors(error: State, y: State, control: StepControl, num_batch: int):
     return worst >= jnp.max(worst, axis=0) * 0.5
 
 
+def _state_at_save(cfg: Config, tableau, j, t, h, state, stages):
+    """``(t_j, state at t_j)`` for save ``j`` inside the step ``[t, t + h]``, on the pair's
+    continuous extension (a zero-length step gives its end)."""
+    t_j = jnp.minimum(j * cfg.save_every, cfg.num_steps).astype(t.dtype) * cfg.dt
+    theta = jnp.where(h > 0, jnp.clip((t_j - t) / jnp.where(h > 0, h, 1.0), 0.0, 1.0), 1.0)
+    return t_j, interpolate(tableau, state, h, stages, theta)
+
+
 _GOLDEN_ITERATIONS = 40  # golden-section shrinks [0, 1] by 0.618 per iteration: 4e-9 of a step
 
 
@@ -489,10 +497,8 @@ def make_attempt(
                 return jnp.where(saved, jnp.where(inside, started, jnp.nan), since)
 
             def one(j, since):
-                t_j = save_time(j, dtype)
-                theta = jnp.where(h > 0, jnp.clip((t_j - t) / jnp.where(h > 0, h, 1.0), 0.0, 1.0), 1.0)
-                x = interpolate(tableau, state, h, stages, theta).x
-                inside = all_inside(cfg, params, x, t_j)
+                t_j, at_save = _state_at_save(cfg, tableau, j, t, h, state, stages)
+                inside = all_inside(cfg, params, at_save.x, t_j)
                 started = jnp.where(jnp.isnan(since), t_j, since)
                 reached = (j >= clock.next_save) & (j < next_save)
                 return jnp.where(reached, jnp.where(inside, started, jnp.nan), since)
@@ -694,9 +700,7 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
 
             def write_saves(rows):
                 def one(j, rows):  # each save time the step passed, on the pair's interpolant
-                    t_j = jnp.minimum(j * cfg.save_every, cfg.num_steps).astype(t0.dtype) * cfg.dt
-                    theta = jnp.where(h > 0, jnp.clip((t_j - t0) / jnp.where(h > 0, h, 1.0), 0.0, 1.0), 1.0)
-                    state = interpolate(tableau, y0, h, stages, theta)
+                    t_j, state = _state_at_save(cfg, tableau, j, t0, h, y0, stages)
                     return write(rows, j - first, _row(cfg, params, t_j, state, c.neighbors))
 
                 return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
