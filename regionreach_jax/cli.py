@@ -65,7 +65,9 @@ def cmd_simulate(args) -> int:
     from .simulation import control_inputs, simulate, summary_lines
 
     scenario = _load(args)
-    result = simulate(scenario, dtype=dtype, progress=not args.quiet)
+    # The adaptive pairs run on all pairs only: a neighbour-list run keeps its own verdict.
+    recheck = args.recheck and not scenario.config().uses_neighbor_list
+    result = simulate(scenario, dtype=dtype, progress=not args.quiet, recheck=recheck)
     out = result.save(args.out)
     plotting.fig1(result, out / "figure.png")
     plotting.diagnostics(result, control_inputs(result), out / "diagnostics.png")
@@ -294,6 +296,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="collision sums over all pairs or a neighbour list (default: the scenario's, auto by N)",
     )
     sim.add_argument("--animate", action="store_true", help="also write animation.gif (see `animate`)")
+    sim.add_argument(
+        "--no-recheck",
+        dest="recheck",
+        action="store_false",
+        help="keep a stopped RK4 run's verdict without rerunning it adaptively (default: rerun "
+        "with tsit5, rtol 1e-8, and report both verdicts)",
+    )
     _add_run_options(sim)
     sim.set_defaults(func=cmd_simulate)
 

@@ -109,6 +109,62 @@ class Monitors:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class EscapeWatch:
+    """Progress over doubling windows of accepted steps (adaptive runs with
+    ``options.escape_windows``), to recognise a finite-time escape long before ``dt_min``.
+
+    The window ending at ``2^j`` accepted steps has twice the steps of the one before. A run
+    whose steps keep some size covers at least as much time in it (constant steps: twice as
+    much; steps shrinking like ``1/n``, an infinite horizon: the same); one escaping in
+    finite time covers less (steps ``h ~ (t* - t)^p``, ``p > 1``: a fixed fraction
+    ``2^(-1/(p-1))``), however slowly its steps reach ``dt_min``.
+
+    Attributes (``[*B]``):
+      mark: the time at the last power-of-two step count.
+      advance: the time the last window covered (NaN before the first).
+      shrinking: consecutive windows that covered less than :data:`ESCAPE_RATIO` times the one
+        before.
+      projected: the windows' advances continued geometrically: the time the run approaches
+        (NaN until a window shrinks; at a ``dt_min`` stall, the time reached).
+    """
+
+    mark: jax.Array
+    advance: jax.Array
+    shrinking: jax.Array
+    projected: jax.Array
+
+
+ESCAPE_RATIO = 0.9
+"""A window covering less than this fraction of the time its predecessor covered counts as
+shrinking (1 is the boundary between a finite and an infinite horizon; below it by a margin)."""
+ESCAPE_FIRST_WINDOW = 512
+"""Windows ending before this many accepted steps never count: the start's transients."""
+
+
+def watch_escape(watch: EscapeWatch, steps, t_new, accept, windows: int, t_final):
+    """``(watch, escaping)`` after an attempt; ``steps``: accepted steps after it.
+
+    ``escaping``: this accepted step closes the ``windows``-th shrinking window in a row and
+    the projection falls before ``t_final``.
+    """
+    at_mark = accept & (steps > 0) & ((steps & (steps - 1)) == 0)
+    covered = t_new - watch.mark
+    ratio = covered / watch.advance  # NaN for the first window
+    counts = at_mark & (steps >= ESCAPE_FIRST_WINDOW)
+    shrinks = counts & (ratio < ESCAPE_RATIO)
+    projected = t_new + covered * ratio / (1.0 - ratio)
+    watch = EscapeWatch(
+        mark=jnp.where(at_mark, t_new, watch.mark),
+        advance=jnp.where(at_mark, covered, watch.advance),
+        shrinking=jnp.where(counts, jnp.where(shrinks, watch.shrinking + 1, 0), watch.shrinking),
+        projected=jnp.where(shrinks, projected, watch.projected),
+    )
+    escaping = shrinks & (watch.shrinking >= windows) & (projected < t_final)
+    return watch, escaping
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class Clock:
     """Time and step size, per run (``[*B]`` per member).
 
@@ -118,6 +174,9 @@ class Clock:
       next_save: index ``j`` of the next save time ``min(j save_every, num_steps) dt``;
         past :func:`num_blocks`: the run reached ``t_final``.
       attempts, rejected: step attempts so far, and how many the error test rejected.
+      escape: :class:`EscapeWatch` (adaptive runs with ``escape_windows > 0``; else ``None``).
+      forced: steps accepted at ``dt_min`` above the error tolerance (``force_dt_min``; else
+        ``None``).
     """
 
     t: jax.Array
@@ -126,6 +185,8 @@ class Clock:
     next_save: jax.Array
     attempts: jax.Array
     rejected: jax.Array
+    escape: EscapeWatch | None = None
+    forced: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -236,9 +297,16 @@ def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
         next_save=jnp.ones(batch, jnp.int32),
         attempts=jnp.zeros(batch, jnp.int32),
         rejected=jnp.zeros(batch, jnp.int32),
+        escape=EscapeWatch(zero, nan, jnp.zeros(batch, jnp.int32), nan) if _watching(cfg) else None,
+        forced=jnp.zeros(batch, jnp.int32) if cfg.adaptive and cfg.control.force_dt_min else None,
     )
     first_stage = _vector_field(cfg)(zero, state, (params, neighbors)) if cfg.adaptive else None
     return Carry(state, jax.lax.stop_gradient(monitors), clock, first_stage, loss, neighbors)
+
+
+def _watching(cfg: Config) -> bool:
+    """Whether the run carries an :class:`EscapeWatch`."""
+    return cfg.adaptive and cfg.control.escape_windows > 0
 
 
 def finished(cfg: Config, carry: Carry) -> jax.Array:
@@ -446,6 +514,9 @@ def make_attempt(
             # accept/reject decision (measured: 2 % off the forward-mode gradient).
             ratio = checkpoint_name(error_ratio(error, state, new, control, num_batch), _CONTROL_NAME)
             passed = ratio <= 1.0
+            if control.force_dt_min:  # at the floor the step goes through (a jump in the field)
+                forced = active & ~passed & (clock.h <= control.dt_min)
+                passed = passed | forced
 
         d2 = closest(cfg, params, new.x, neighbors)[0]
         # One reduction over every entry (NaN compares false, so a NaN anywhere counts).
@@ -469,10 +540,23 @@ def make_attempt(
             h_ctrl, prev_ratio = next_step_size(
                 control, tableau.order, h, jax.lax.stop_gradient(ratio), clock.prev_ratio, accept
             )
+            if control.force_dt_min:
+                h_ctrl = jnp.maximum(h_ctrl, control.dt_min)
             h_next = jnp.where(active, h_ctrl, clock.h)
             prev_ratio = jnp.where(active, prev_ratio, clock.prev_ratio)
             reached_end = accept & lands
             stall = active & ~event & ~reached_end & (h_next < control.dt_min)
+            escape = clock.escape
+            if escape is not None:
+                t_final = save_time(last_save, dtype)
+                escape, escaping = watch_escape(escape, k + 1, t_new, accept, control.escape_windows, t_final)
+                stall = stall | (active & ~reached_end & escaping)
+                # A dt_min stall approaches the time it reached.
+                escape = dataclasses.replace(
+                    escape,
+                    projected=jnp.where(stall & ~escaping, jnp.where(accept, t_new, t), escape.projected),
+                )
+                escape = jax.lax.stop_gradient(escape)
             out_of_steps = active & ~event & ~reached_end & ~stall & (attempts >= control.max_steps)
 
         keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
@@ -577,6 +661,8 @@ def make_attempt(
             next_save=next_save,
             attempts=attempts,
             rejected=clock.rejected + (active & ~passed).astype(jnp.int32),
+            escape=None if tableau is None else escape,
+            forced=None if clock.forced is None else clock.forced + forced.astype(jnp.int32),
         )
         first_stage = carry.first_stage
         if tableau is not None:

@@ -15,13 +15,21 @@ keeps no trajectory has the same metrics as a single run. Keys:
 ``barrier_crossed``        a pairwise distance reached ``r`` or less
 ``diverged``               a state entry became non-finite or exceeded the threshold
 ``stalled``                adaptive integrators: the step fell below ``dt_min`` (a finite-time
-                           escape, or stiffness the explicit pair cannot pass)
+                           escape, or stiffness the explicit pair cannot pass), or, with
+                           ``options.escape_windows``, the steps' progress shrank toward a
+                           finite time
 ``event_time``             time of the first event (NaN / ``null``: none); a barrier crossing is
                            located inside its step
-``event_step_size``        the step size at the event (for ``stalled``: the one below ``dt_min``)
+``event_step_size``        the step size at the event (for ``stalled``: the one below ``dt_min``,
+                           or the next step when ``options.escape_windows`` stopped the run)
+``escape_time``            ``stalled`` only: the time the run approaches (the steps' advances
+                           continued geometrically when ``escape_windows`` stopped it; the time
+                           reached at a ``dt_min`` stall); NaN / ``null`` otherwise
 ``completed``              the run reached ``t_final`` with no event
 ``final_time``             time of the final (last good) state
 ``steps``                  accepted steps;  ``rejected_steps``: attempts the error test rejected
+``forced_steps``           adaptive with ``options.force_dt_min``: steps accepted at ``dt_min``
+                           above the tolerance (a jump in the vector field); 0 otherwise
 ``final_step_size``        the step size the run would take next (``dt`` for RK4)
 ``status``                 ``completed``, ``barrier_crossed``, ``diverged``, ``stalled``,
                            ``max_steps`` (the adaptive step budget ran out before ``t_final``),
@@ -63,9 +71,10 @@ FLOAT_KEYS = (
     "final_time",
     "event_step_size",
     "final_step_size",
+    "escape_time",
 )
 BOOL_KEYS = ("barrier_crossed", "diverged", "stalled", "completed")
-INT_KEYS = ("steps", "rejected_steps")
+INT_KEYS = ("steps", "rejected_steps", "forced_steps")
 
 
 def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
@@ -79,6 +88,8 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
     velocity_error = jnp.sqrt(jnp.sum((state.v - xd0) ** 2, axis=1))  # [N, *B]
     completed = (mon.status == RUNNING) & (clock.next_save > integrate.num_blocks(cfg))
     nan = jnp.array(jnp.nan, dtype)
+    stalled = mon.status == STALLED
+    approached = mon.event_time if clock.escape is None else clock.escape.projected
     return {
         "min_distance": jnp.sqrt(mon.min_dist2),
         "final_min_distance": jnp.sqrt(final_d2),
@@ -92,14 +103,16 @@ def summarize(cfg: Config, params: Params, carry: Carry) -> dict:
         "max_abs_tau": mon.max_abs_tau,
         "barrier_crossed": mon.status == BARRIER_CROSSED,
         "diverged": mon.status == DIVERGED,
-        "stalled": mon.status == STALLED,
+        "stalled": stalled,
         "event_time": mon.event_time,
+        "escape_time": jnp.where(stalled, approached, nan),
         "event_step_size": mon.event_step_size,
         "final_step_size": clock.h,
         "completed": completed,
         "final_time": t_end,
         "steps": mon.steps_done,
         "rejected_steps": clock.rejected,
+        "forced_steps": jnp.zeros_like(clock.rejected) if clock.forced is None else clock.forced,
         "status_code": jnp.where((mon.status == RUNNING) & ~completed, INCOMPLETE, mon.status),
         "event_step": mon.event_step,
         "steps_done": mon.steps_done,

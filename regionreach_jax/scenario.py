@@ -90,6 +90,12 @@ class _Table:
         value = self.raw(name, default)
         return _number(value, self.key(name), positive=positive, nonnegative=nonnegative, integer=integer)
 
+    def boolean(self, name, default: bool) -> bool:
+        value = self.raw(name, default)
+        if not isinstance(value, bool):
+            raise ValueError(f"{self.key(name)}: expected true or false, got {value!r}")
+        return value
+
     def string(self, name, default, choices):
         value = self.raw(name, default)
         if value not in choices:
@@ -308,6 +314,10 @@ def resolve(data: dict) -> dict:
         "dt_min": opt.number("dt_min", StepControl.dt_min, positive=True),
         "dt_max": opt.number("dt_max", StepControl.dt_max, positive=True),
         "max_steps": opt.number("max_steps", StepControl.max_steps, positive=True, integer=True),
+        "escape_windows": opt.number(
+            "escape_windows", StepControl.escape_windows, nonnegative=True, integer=True
+        ),
+        "force_dt_min": opt.boolean("force_dt_min", StepControl.force_dt_min),
     }
     opt.finish()
     _check_integrator(out["options"], n)
@@ -485,7 +495,7 @@ class Scenario:
         opt = self.data["options"]
         if SOLVERS[opt["integrator"]] is None:
             return StepControl()
-        keys = ("rtol", "atol", "dt_min", "dt_max", "max_steps")
+        keys = ("rtol", "atol", "dt_min", "dt_max", "max_steps", "escape_windows", "force_dt_min")
         return StepControl(**{k: opt[k] for k in keys})
 
     def params(self, dtype=None) -> Params:

@@ -23,6 +23,9 @@ from . import integrate, metrics, regions
 from .controller import STATE_FIELDS, Config, Params, State, closed_loop
 from .scenario import Scenario
 
+RK4_STOPS = ("diverged", "barrier_crossed")
+"""Fixed-step verdicts a recheck reruns adaptively (a stop that the step size may have caused)."""
+RK4_STABILITY_LIMIT = 2.8  # RK4's stability region along the negative real axis: dt |λ| ≈ 2.785
 VELOCITY_TOLERANCE = 0.1  # |v_i - ẋ_0| at the end counted as "matched" (Fig. 1 claim 4)
 _TARGET_SEGMENTS = 50
 
@@ -81,7 +84,60 @@ class Result:
         return out
 
 
-def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity=None) -> Result:
+RECHECK_DEFAULTS = {
+    "integrator": "tsit5",
+    "rtol": 1e-8,
+    "atol": 1e-10,
+    "dt_min": 1e-10,
+    "max_steps": 500_000,
+    "escape_windows": 2,
+    "force_dt_min": True,
+}
+"""The recheck's adaptive integrator unless a ``[recheck]`` table (or ``simulate(recheck=...)``)
+says otherwise.
+``escape_windows = 2``: an escaping run is stopped (``stalled``) once two doubling windows
+of its steps in a row covered less time each than the one before; without it, an escape whose
+steps shrink like ``(t* - t)^p`` with ``p > 1`` crawls toward ``dt_min`` for hundreds of
+thousands of attempts (measured on the literal model's η × γ map). ``force_dt_min``: a step at
+``dt_min`` goes through, so a jump in the vector field (the torque jumps where a pair's distance
+crosses ``R``) no longer stalls a healthy run (it did 2 of the first 512 members of
+``sweeps/stabilized_random.toml``); an escape still stops, as diverged or by the watch."""
+
+
+def recheck_options(value, base: Scenario) -> dict | None:
+    """The recheck's integrator options from ``recheck = true | false`` or a table of
+    adaptive-integrator options (a sweep file's ``[recheck]``, ``simulate(recheck=...)``);
+    ``None`` for ``false``."""
+    if value is False:
+        return None
+    if value is True:
+        value = {}
+    if not isinstance(value, dict):
+        raise ValueError(f"recheck: expected true, false or a table of integrator options, got {value!r}")
+    known = set(RECHECK_DEFAULTS) | {"dt_max"}
+    unknown = sorted(set(value) - known)
+    if unknown:
+        raise ValueError(f"recheck.{unknown[0]}: unknown key (known: {sorted(known)})")
+    if base.config().adaptive:
+        raise ValueError(
+            f"recheck: the base already runs the adaptive integrator {base.data['options']['integrator']!r}; "
+            "a recheck reruns fixed-step RK4 stops (set options.integrator = 'rk4' or drop recheck)"
+        )
+    options = dict(RECHECK_DEFAULTS, **value)
+    try:
+        checked = base.replace(**{f"options.{k}": v for k, v in options.items()})
+    except ValueError as err:
+        raise ValueError(f"recheck: {err}") from None
+    if not checked.config().adaptive:
+        raise ValueError(
+            f"recheck.integrator: {options['integrator']!r} is not adaptive (use tsit5 or dopri5)"
+        )
+    return options
+
+
+def simulate(
+    scenario: Scenario, *, dtype=None, progress: bool = False, capacity=None, recheck: bool | dict = False
+) -> Result:
     """Run one scenario to ``t_final`` (or to its first event).
 
     Args:
@@ -93,11 +149,64 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
       capacity: initial neighbour-list capacities (``interactions = "neighbor-list"``; default
         sized from ``x0``). An overflow enlarges them and redoes the segment, so the result does
         not depend on this, only the cost does.
+      recheck: ``True`` (or a table of adaptive-integrator options, as a sweep's
+        ``[recheck]``): when a fixed-step run stops (diverged, barrier crossed), rerun it with
+        the adaptive pair (:data:`RECHECK_DEFAULTS`). If the rerun completes, the stop was the
+        step size's: the result is the rerun's. If it stops too, the result stays the
+        fixed-step run's. Either way ``metrics`` gains ``rk4_status``, ``rk4_event_time``,
+        ``stiffness_hint`` (``dt`` times the Jacobian's spectral radius at RK4's last good
+        state; past about 2.8 RK4 is unstable), ``rechecked``, ``recheck_status``,
+        ``recheck_event_time`` and ``verdict`` (a sentence with both verdicts). The CLI's
+        ``simulate`` rechecks by default (``--no-recheck``).
 
     Returns:
       A :class:`Result`. Events (barrier crossed, divergence) do not raise: they are in
       ``result.metrics`` and ``result.event``; call ``result.raise_if_failed()`` to raise.
     """
+    result, params, carry = _integrate(scenario, dtype, progress, capacity)
+    options = (
+        recheck_options(recheck, scenario) if recheck is not False and not result.config.adaptive else None
+    )
+    if options is None or result.metrics["status"] not in RK4_STOPS:
+        return result
+    hint = float(integrate.stiffness_hint_jit(result.config, params, carry))
+    rerun_scenario = scenario.replace(**{f"options.{k}": v for k, v in options.items()})
+    rerun = _integrate(rerun_scenario, dtype, progress, capacity)[0]
+    first, second = result.metrics, rerun.metrics
+    said = f"RK4 {_verdict(first)}; {options['integrator']} "
+    if second["completed"]:
+        said += "completes: the stop is the step size's, not the controller's"
+    else:
+        said += f"also stops ({_verdict(second)}): the stop is the controller's, not the step size's"
+    if second["completed"] and hint > RK4_STABILITY_LIMIT:
+        said += (
+            f" (at RK4's last good state dt·ρ(J) = {hint:.3g}, past RK4's stability limit of about "
+            f"{RK4_STABILITY_LIMIT}: a smaller dt or --integrator tsit5 runs it)"
+        )
+    else:
+        said += f" (dt·ρ(J) = {hint:.3g} at RK4's last good state)"
+    added = {
+        "rk4_status": first["status"],
+        "rk4_event_time": first["event_time"],
+        "stiffness_hint": hint,
+        "rechecked": True,
+        "recheck_status": second["status"],
+        "recheck_event_time": second["event_time"],
+        "verdict": said,
+    }
+    kept = rerun if second["completed"] else result
+    return dataclasses.replace(kept, metrics=kept.metrics | added)
+
+
+def _verdict(run_metrics: dict) -> str:
+    """``diverged at 0.0100 s`` (the status and its time)."""
+    when = run_metrics["event_time"]
+    name = run_metrics["status"].replace("_", " ")
+    return name if when is None else f"{name} at {when:.4f} s"
+
+
+def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Result, Params, integrate.Carry]:
+    """One integration of ``scenario``: the result, its params and the final carry."""
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
@@ -137,7 +246,7 @@ def simulate(scenario: Scenario, *, dtype=None, progress: bool = False, capacity
     trajectory = {k: v[keep] for k, v in trajectory.items()}
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
     result_metrics = metrics.to_python(summary, dt=metrics.fixed_dt(cfg))
-    return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory)
+    return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory), params, carry
 
 
 def _progress_bar(enabled: bool, total: float, name: str):
@@ -165,6 +274,18 @@ def describe_event(run_metrics: dict, trajectory: dict | None = None) -> str | N
         return (
             f"collision barrier crossed at {when}: robots {robots} came within r "
             f"(min distance {run_metrics['min_distance']:.4g})"
+        )
+    approached = run_metrics.get("escape_time")
+    if (
+        run_metrics["status"] == "stalled"
+        and approached is not None
+        and approached > run_metrics["event_time"]
+    ):
+        return (
+            f"stalled at {when}: the adaptive steps are shrinking toward a finite time, "
+            f"t ≈ {approached:.4f} s (options.escape_windows doubling windows of steps in a row each "
+            f"covered less time than the one before; robots {robots} carry the largest local "
+            "error): the solution is escaping in finite time"
         )
     if run_metrics["status"] == "stalled":
         return (
@@ -267,6 +388,9 @@ def summary_lines(result: Result) -> list[str]:
             f"{cfg.integrator} (rtol = {cfg.control.rtol:g}, atol = {cfg.control.atol:g}): "
             f"{m['steps']} steps, {m['rejected_steps']} rejected"
         )
+        if m["forced_steps"]:
+            dt_min = cfg.control.dt_min
+            stepping += f", {m['forced_steps']} forced at dt_min = {dt_min:g} (a jump in the vector field)"
     else:
         stepping = f"RK4, dt = {cfg.dt:g}"
     lines = [
@@ -277,6 +401,8 @@ def summary_lines(result: Result) -> list[str]:
         lines.append(f"completed t = {m['final_time']:.4g} s without events")
     else:
         lines.append("EVENT: " + (result.event or "stopped"))
+    if m.get("rechecked"):
+        lines.append("recheck: " + m["verdict"])
     until = "" if m["completed"] else f" (measured on the last good state, t = {m['final_time']:.4f} s)"
     lines.append("Fig. 1 claims" + until + ":")
     for c in result.claims():
@@ -296,7 +422,17 @@ def summary_lines(result: Result) -> list[str]:
     return lines
 
 
-__all__ = ["Result", "Claim", "simulate", "fig1_claims", "theorem_condition", "summary_lines", "STATE_FIELDS"]
+__all__ = [
+    "Result",
+    "Claim",
+    "RECHECK_DEFAULTS",
+    "recheck_options",
+    "simulate",
+    "fig1_claims",
+    "theorem_condition",
+    "summary_lines",
+    "STATE_FIELDS",
+]
 
 
 @functools.partial(jax.jit, static_argnames="cfg")

@@ -256,6 +256,19 @@ class StepControl:
     ``h_next = h * clip(safety ratio^-k_I prev^k_P, factor_min, factor_max)`` with
     ``k_P = 0.2 / q``, ``k_I = 1 / q - 0.75 k_P`` (Hairer's DOPRI5 choice, ``q`` the pair's
     order); after a rejection ``h_next = h * clip(safety ratio^(-1/q), factor_min, 1)``.
+
+    ``escape_windows > 0`` also stops a run as stalled once that many doubling windows of
+    accepted steps in a row each covered less time than the one before (a finite-time escape,
+    recognised long before its steps reach ``dt_min``; see
+    :class:`~regionreach_jax.integrate.EscapeWatch`). 0: only ``dt_min`` and ``max_steps``
+    stop a run short.
+
+    ``force_dt_min``: a step tried at ``dt_min`` is accepted whatever its error (counted in
+    :attr:`~regionreach_jax.integrate.Clock.forced`), and steps never go below ``dt_min``, so a
+    jump in the vector field (the controller's torque jumps where a pair's distance crosses
+    ``R``: ``V_ij`` is C¹ there, not C²) is stepped over instead of stalling the run; an escape
+    still ends as diverged, or as stalled by ``escape_windows``. diffrax's ``force_dtmin``
+    makes the same choice.
     """
 
     rtol: float = 1e-6
@@ -263,6 +276,8 @@ class StepControl:
     dt_min: float = 1e-10
     dt_max: float = 0.1
     max_steps: int = 1_000_000
+    escape_windows: int = 0
+    force_dt_min: bool = False
     safety: float = 0.9
     factor_min: float = 0.2
     factor_max: float = 10.0

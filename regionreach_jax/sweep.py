@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import graph as graph_lib
-from . import integrate, metrics
+from . import integrate, metrics, simulation
 from . import members as members_lib
 from .controller import Config, Params
 from .scenario import PRESETS, Scenario, load_scenario, preset
@@ -243,37 +243,8 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
     return spec
 
 
-RECHECK_DEFAULTS = {"integrator": "tsit5", "rtol": 1e-8, "atol": 1e-10, "dt_min": 1e-10, "max_steps": 500_000}
-"""The recheck's adaptive integrator unless the sweep file's ``[recheck]`` table says otherwise."""
-
-
-def _parse_recheck(value, base: Scenario) -> dict | None:
-    """``recheck = true | false`` or a table of adaptive-integrator options."""
-    if value is False:
-        return None
-    if value is True:
-        value = {}
-    if not isinstance(value, dict):
-        raise ValueError(f"recheck: expected true, false or a table of integrator options, got {value!r}")
-    known = {"integrator", "rtol", "atol", "dt_min", "dt_max", "max_steps"}
-    unknown = sorted(set(value) - known)
-    if unknown:
-        raise ValueError(f"recheck.{unknown[0]}: unknown key (known: {sorted(known)})")
-    if base.config().adaptive:
-        raise ValueError(
-            f"recheck: the base already runs the adaptive integrator {base.data['options']['integrator']!r}; "
-            "a recheck reruns fixed-step RK4 stops (set options.integrator = 'rk4' or drop recheck)"
-        )
-    options = dict(RECHECK_DEFAULTS, **value)
-    try:
-        checked = base.replace(**{f"options.{k}": v for k, v in options.items()})
-    except ValueError as err:
-        raise ValueError(f"recheck: {err}") from None
-    if not checked.config().adaptive:
-        raise ValueError(
-            f"recheck.integrator: {options['integrator']!r} is not adaptive (use tsit5 or dopri5)"
-        )
-    return options
+RECHECK_DEFAULTS = simulation.RECHECK_DEFAULTS
+_parse_recheck = simulation.recheck_options
 
 
 def with_recheck(spec: SweepSpec, options: dict | bool = True) -> SweepSpec:
@@ -525,21 +496,9 @@ def run_members(
       member's last good state (:func:`integrate.stiffness_hint`).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
-    devices = jax.local_devices()[:batch]  # fewer members than devices: one each
-    per_device = -(-batch // len(devices))
-    block = min(block_size, per_device) if block_size else member_block(per_device)
-    per_device = -(-per_device // block) * block
-    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
-    params = _pad_members(params, per_device * len(devices))
-    params = jax.tree.map(
-        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
-    )
-    carry = integrate.start(params, cfg=cfg)
-    padding = jnp.arange(per_device * len(devices)) >= (batch if active is None else active)
-    sharding = carry.monitors.status.sharding
-    carry = integrate.freeze(carry, padding)
-    status = jax.device_put(carry.monitors.status, sharding)
-    carry = dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
+    mesh, size, block = _member_layout(batch, block_size)
+    params = _on_mesh(_pad_members(params, size), mesh)
+    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active))
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
@@ -551,6 +510,84 @@ def run_members(
     if stiffness:
         summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
     return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
+
+
+def _member_layout(batch: int, block_size: int | None = None):
+    """``(mesh, size, block)`` for ``batch`` members: the local devices (one member each if
+    fewer), ``size`` members in all (padded to whole blocks on every device), ``block`` per
+    member block."""
+    devices = jax.local_devices()[:batch]  # fewer members than devices: one each
+    per_device = -(-batch // len(devices))
+    block = min(block_size, per_device) if block_size else member_block(per_device)
+    per_device = -(-per_device // block) * block
+    return jax.sharding.Mesh(np.array(devices), ("members",)), per_device * len(devices), block
+
+
+def _on_mesh(params: Params, mesh) -> Params:
+    return jax.tree.map(
+        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
+    )
+
+
+def _started(cfg: Config, params: Params, frozen) -> integrate.Carry:
+    """The starting carry of ``params``' members, ``frozen`` ones (padding) stopped."""
+    carry = integrate.start(params, cfg=cfg)
+    sharding = carry.monitors.status.sharding
+    carry = integrate.freeze(carry, frozen)
+    status = jax.device_put(carry.monitors.status, sharding)
+    return dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
+
+
+@jax.jit
+def _take_members(params: Params, members) -> Params:
+    """``params`` of the members ``members`` (indices along the member axis)."""
+    return jax.tree.map(lambda leaf: leaf[..., members] if _is_member_leaf(leaf) else leaf, params)
+
+
+@jax.jit
+def _refilled(fresh: integrate.Carry, carry: integrate.Carry, slots) -> integrate.Carry:
+    """``carry`` with the member slots ``slots`` (a mask) restarted from ``fresh``."""
+    return jax.tree.map(lambda a, b: jnp.where(slots, a, b), fresh, carry)
+
+
+def run_queue(
+    cfg: Config, params: Params, *, slots: int, segments: int = 10, active: int | None = None
+) -> dict:
+    """:func:`run_members` for members whose costs differ widely (the adaptive recheck):
+    ``slots`` member slots step at a time, and a slot whose member has finished takes the next
+    waiting member at the next segment's end, so a member block costs about its members'
+    mean, not its slowest member (a block of 32 costs what its slowest member does).
+
+    Each member takes the steps of its own run whatever its slot and its block-mates, so the
+    metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
+    """
+    batch = jax.tree.leaves(params)[-1].shape[-1]
+    active = batch if active is None else active
+    mesh, size, block = _member_layout(min(slots, active), None)
+    waiting = list(range(active))
+    member_of = np.array([waiting.pop(0) if waiting else -1 for _ in range(size)])
+    slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+    carry = _started(cfg, slot_params, member_of < 0)
+    total = integrate.num_blocks(cfg)
+    blocks = -(-total // min(segments, total))
+    results: dict[int, dict] = {}
+    while len(results) < active:
+        carry = _ensemble_segment(slot_params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
+        done = np.asarray(integrate.finished(cfg, carry)) & (member_of >= 0)
+        if not done.any():
+            continue
+        summary = jax.tree.map(np.asarray, metrics.summarize_jit(slot_params, carry, cfg=cfg))
+        for slot in np.flatnonzero(done):
+            results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
+            member_of[slot] = waiting.pop(0) if waiting else -1
+        refill = done & (member_of >= 0)
+        if refill.any():
+            slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+            fresh = _started(cfg, slot_params, member_of < 0)
+            restarted = _refilled(fresh, carry, jnp.asarray(refill))
+            # Keep the carry's layout: another sharding would compile the segment again.
+            carry = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), restarted, carry)
+    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
 
 
 def metric_rows(batched: dict, dt: float) -> list[dict]:
@@ -599,7 +636,7 @@ RECHECK_COLUMNS = ("rk4_status", "rk4_event_time", "stiffness_hint", "rechecked"
 """Extra columns of a rechecked sweep: RK4's own verdict and event time, ``dt`` times the
 Jacobian's estimated spectral radius at RK4's last good state (RK4 is stable up to about
 2.8), and whether the member was rerun with the adaptive integrator."""
-RK4_STOPS = ("diverged", "barrier_crossed")
+RK4_STOPS = simulation.RK4_STOPS
 
 
 def _axis_cell(value):
@@ -1168,25 +1205,22 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
             rechecked=False,
         )
     stops = [k for k, row in enumerate(rows) if row[STATUS_COLUMN] in RK4_STOPS]
-    # Similar stiffness, similar step counts: a member block costs what its slowest member does.
-    stops.sort(key=lambda k: rows[k]["stiffness_hint"])
     if stops:
         recheck_cfg = spec.recheck_scenario().config()
-        batch = _recheck_batch(chunk)
-        for begin in range(0, len(stops), batch):
-            group = stops[begin : begin + batch]
-            members = [indices[k] for k in group]
-            members += [members[-1]] * (batch - len(members))
-            rerun = run_members(recheck_cfg, member_params(spec, members, dtype), active=len(group))
-            for k, m in zip(group, metric_rows(rerun, None)):
-                rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
-                rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
+        slots = _recheck_batch(chunk)
+        # Padded to whole slot sets: few distinct shapes, few compiles of the member gather.
+        members = [indices[k] for k in stops]
+        members += [members[-1]] * (-len(members) % slots)
+        rerun = run_queue(recheck_cfg, member_params(spec, members, dtype), slots=slots, active=len(stops))
+        for k, m in zip(stops, metric_rows(rerun, None)):
+            rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
+            rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
     return rows
 
 
 def _recheck_batch(chunk: int) -> int:
-    """Members per recheck batch: a whole number of member blocks on every device (one
-    compile for every recheck of a sweep), at most the chunk size."""
+    """Member slots of the recheck's queue: a whole number of member blocks on every device
+    (one compile for every recheck of a sweep), at most the chunk size."""
     devices = len(jax.local_devices())
     return min(chunk, devices * member_block(-(-chunk // devices)))
 

@@ -348,3 +348,25 @@ def test_a_float32_sweep_follows_the_float64_one(mixed_rows):
     for row32, row64 in zip(rows32, mixed_rows):
         for key in ("min_distance", "final_min_distance", "final_max_velocity_error", "max_alpha"):
             assert row32[key] == pytest.approx(row64[key], rel=1e-4), key
+
+
+def test_a_recheck_queue_gives_each_member_its_own_run():
+    """``run_queue``: 5 members through 2 slots (finished slots refilled at segment ends)
+    equal ``run_members`` on all 5 at once, member by member (to round-off, as in
+    test_solvers' ensemble test: an accept/reject at a ratio within round-off of 1 may flip)."""
+    base = rr.preset("paper-stabilized").replace(
+        t_final=0.3, **{"options.integrator": "tsit5", "options.rtol": 1e-8}
+    )
+    scenarios = [
+        base.replace(**{"gains.K": [k, k + 1.0], "modifications.estimator_kappa": kappa})
+        for k, kappa in ((3.0, 20.0), (42.3, 1.5), (10.0, 300.0), (5.0, 0.0), (20.0, 50.0))
+    ]
+    params = sw.stack_members([s.params() for s in scenarios])
+    together = sw.metric_rows(sw.run_members(base.config(), params), None)
+    queued = sw.metric_rows(sw.run_queue(base.config(), params, slots=2), None)
+    assert len({row["steps"] for row in together}) > 2  # the members' costs differ
+    for a, b in zip(together, queued):
+        assert a["status"] == b["status"] == "completed"
+        assert a["steps"] == pytest.approx(b["steps"], rel=0.02)
+        for key in ("min_distance", "final_max_velocity_error", "final_max_violation", "max_abs_tau"):
+            assert a[key] == pytest.approx(b[key], rel=1e-8, abs=1e-12), key
