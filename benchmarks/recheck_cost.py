@@ -11,11 +11,14 @@ Cases:
   ``sweeps/stabilized_random.toml`` over 10 s, where RK4 calls the stiff members diverged
   and the recheck completes them.
 
-Rows: ``{case, mode, members, wall_s, wall_s_min, wall_s_max, ratio, statuses}`` (``ratio``:
-the recheck's median over RK4's).
+Rows: ``{case, mode, checkout, members, wall_s, wall_s_min, wall_s_max, ratio, statuses}``
+(``ratio``: the recheck's median over the same checkout's RK4). ``--baseline DIR`` (a checkout
+of another revision, e.g. ``git worktree add /tmp/baseline c79b367``) times that code too, on
+the cases of ``--baseline-cases`` (default ``stabilized``: the literal case's recheck took over
+25 minutes before escapes were recognised early), interleaved.
 
     python benchmarks/recheck_cost.py [--cases literal stabilized] [--members 512]
-        [--repeats 3] [--json PATH]
+        [--repeats 3] [--baseline DIR [--baseline-cases stabilized]] [--json PATH]
 """
 
 from __future__ import annotations
@@ -61,9 +64,10 @@ print(json.dumps({"wall_s": wall, "members": len(rows), "statuses": statuses}))
 """
 
 
-def run_probe(case: str, members: int, recheck: bool) -> dict:
+def run_probe(case: str, members: int, recheck: bool, checkout: pathlib.Path = ROOT) -> dict:
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={os.cpu_count() or 1}")
     env.pop("REGIONREACH_COMPILE_CACHE", None)
+    env["PYTHONPATH"] = str(checkout)
     stabilized = str(ROOT / "sweeps" / "stabilized_random.toml")
     out = subprocess.run(
         [sys.executable, "-c", PROBE, case, str(members), "1" if recheck else "0", stabilized],
@@ -71,41 +75,44 @@ def run_probe(case: str, members: int, recheck: bool) -> dict:
         capture_output=True,
         text=True,
         env=env,
-        cwd=ROOT,
+        cwd=checkout,
     )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--cases", nargs="+", choices=["literal", "stabilized"], default=["literal", "stabilized"]
-    )
+    cases = ["literal", "stabilized"]
+    parser.add_argument("--cases", nargs="+", choices=cases, default=cases)
     parser.add_argument("--members", type=int, default=512, help="stabilized: members of the sweep file")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--baseline", type=pathlib.Path, help="another checkout, timed side by side")
+    parser.add_argument("--baseline-cases", nargs="+", choices=cases, default=["stabilized"])
     parser.add_argument("--json", type=pathlib.Path)
     args = parser.parse_args(argv)
+    plan = [("this", ROOT, case) for case in args.cases]
+    if args.baseline:
+        plan += [("baseline", args.baseline.resolve(), case) for case in args.baseline_cases]
     runs: dict = {}
     for repeat in range(args.repeats):
-        for case in args.cases:
+        for checkout, folder, case in plan:
             for recheck in (False, True):
-                probe = run_probe(case, args.members, recheck)
-                runs.setdefault((case, recheck), []).append(probe)
+                probe = run_probe(case, args.members, recheck, folder)
+                runs.setdefault((checkout, case, recheck), []).append(probe)
                 mode = "rk4 + recheck" if recheck else "rk4"
-                print(
-                    f"  repeat {repeat + 1}: {case} {mode}: {probe['wall_s']:.1f} s {probe['statuses']}",
-                    flush=True,
-                )
+                said = f"{probe['wall_s']:.1f} s {probe['statuses']}"
+                print(f"  repeat {repeat + 1}: {checkout} {case} {mode}: {said}", flush=True)
     rows = []
-    for case in args.cases:
-        plain = statistics.median(p["wall_s"] for p in runs[(case, False)])
+    for checkout, _, case in plan:
+        plain = statistics.median(p["wall_s"] for p in runs[(checkout, case, False)])
         for recheck in (False, True):
-            probes = runs[(case, recheck)]
+            probes = runs[(checkout, case, recheck)]
             walls = [p["wall_s"] for p in probes]
             rows.append(
                 {
                     "case": case,
                     "mode": "rk4 + recheck" if recheck else "rk4",
+                    "checkout": checkout,
                     "members": probes[0]["members"],
                     "wall_s": statistics.median(walls),
                     "wall_s_min": min(walls),
@@ -115,12 +122,13 @@ def main(argv=None) -> dict:
                 }
             )
     print(
-        f"{'case':>11} {'mode':>14} {'members':>7} {'wall s (median [min-max])':>26} {'x rk4':>6}  statuses"
+        f"{'case':>11} {'mode':>14} {'checkout':>9} {'members':>7} {'wall s (median [min-max])':>26} "
+        f"{'x rk4':>6}  statuses"
     )
     for r in rows:
         spread = f"{r['wall_s']:.1f} [{r['wall_s_min']:.1f}-{r['wall_s_max']:.1f}]"
         print(
-            f"{r['case']:>11} {r['mode']:>14} {r['members']:>7} {spread:>26} "
+            f"{r['case']:>11} {r['mode']:>14} {r['checkout']:>9} {r['members']:>7} {spread:>26} "
             f"{r['ratio']:>6.2f}  {r['statuses']}"
         )
     figures = {"cpu_count": os.cpu_count(), "repeats": args.repeats, "rows": rows}
