@@ -65,8 +65,9 @@ def cmd_simulate(args) -> int:
     from .simulation import control_inputs, simulate, summary_lines
 
     scenario = _load(args)
-    # The adaptive pairs run on all pairs only: a neighbour-list run keeps its own verdict.
-    recheck = args.recheck and not scenario.config().uses_neighbor_list
+    # The adaptive pairs run on all pairs only, and the recheck's rtol of 1e-8 is below
+    # float32's round-off: neighbour-list and --f32 runs keep their own verdict.
+    recheck = args.recheck and not args.f32 and not scenario.config().uses_neighbor_list
     result = simulate(scenario, dtype=dtype, progress=not args.quiet, recheck=recheck)
     out = result.save(args.out)
     plotting.fig1(result, out / "figure.png")

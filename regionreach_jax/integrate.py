@@ -137,6 +137,10 @@ class EscapeWatch:
 ESCAPE_RATIO = 0.9
 """A window covering less than this fraction of the time its predecessor covered counts as
 shrinking (1 is the boundary between a finite and an infinite horizon; below it by a margin)."""
+FORCED_IN_A_ROW = 8
+"""With ``force_dt_min``, this many forced steps in a row stop the run as stalled: a jump in
+the vector field passes in one or two (measured: one, on the stabilised sweep's member 267);
+a run that cannot take a step above ``dt_min`` step after step is escaping or too stiff."""
 ESCAPE_FIRST_WINDOW = 512
 """Windows ending before this many accepted steps never count: the start's transients."""
 
@@ -176,7 +180,7 @@ class Clock:
       attempts, rejected: step attempts so far, and how many the error test rejected.
       escape: :class:`EscapeWatch` (adaptive runs with ``escape_windows > 0``; else ``None``).
       forced: steps accepted at ``dt_min`` above the error tolerance (``force_dt_min``; else
-        ``None``).
+        ``None``).   forced_run: how many of the last steps were forced, in a row.
     """
 
     t: jax.Array
@@ -187,6 +191,7 @@ class Clock:
     rejected: jax.Array
     escape: EscapeWatch | None = None
     forced: jax.Array | None = None
+    forced_run: jax.Array | None = None
 
 
 @jax.tree_util.register_dataclass
@@ -290,6 +295,7 @@ def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
     )
     control = cfg.control
     first_h = cfg.dt if not cfg.adaptive else min(max(cfg.dt, control.dt_min), control.dt_max)
+    forcing = cfg.adaptive and control.force_dt_min
     clock = Clock(
         t=zero,
         h=jnp.full(batch, first_h, dtype),
@@ -298,7 +304,8 @@ def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
         attempts=jnp.zeros(batch, jnp.int32),
         rejected=jnp.zeros(batch, jnp.int32),
         escape=EscapeWatch(zero, nan, jnp.zeros(batch, jnp.int32), nan) if _watching(cfg) else None,
-        forced=jnp.zeros(batch, jnp.int32) if cfg.adaptive and cfg.control.force_dt_min else None,
+        forced=jnp.zeros(batch, jnp.int32) if forcing else None,
+        forced_run=jnp.zeros(batch, jnp.int32) if forcing else None,
     )
     first_stage = _vector_field(cfg)(zero, state, (params, neighbors)) if cfg.adaptive else None
     return Carry(state, jax.lax.stop_gradient(monitors), clock, first_stage, loss, neighbors)
@@ -546,6 +553,11 @@ def make_attempt(
             prev_ratio = jnp.where(active, prev_ratio, clock.prev_ratio)
             reached_end = accept & lands
             stall = active & ~event & ~reached_end & (h_next < control.dt_min)
+            forced_run = None
+            if control.force_dt_min:
+                # A jump passes in a forced step or two; a run forced step after step is stuck.
+                forced_run = jnp.where(forced, clock.forced_run + 1, jnp.where(accept, 0, clock.forced_run))
+                stall = active & ~event & ~reached_end & (forced_run >= FORCED_IN_A_ROW)
             escape = clock.escape
             if escape is not None:
                 t_final = save_time(last_save, dtype)
@@ -663,6 +675,7 @@ def make_attempt(
             rejected=clock.rejected + (active & ~passed).astype(jnp.int32),
             escape=None if tableau is None else escape,
             forced=None if clock.forced is None else clock.forced + forced.astype(jnp.int32),
+            forced_run=None if tableau is None else forced_run,
         )
         first_stage = carry.first_stage
         if tableau is not None:

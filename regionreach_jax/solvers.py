@@ -266,9 +266,10 @@ class StepControl:
     ``force_dt_min``: a step tried at ``dt_min`` is accepted whatever its error (counted in
     :attr:`~regionreach_jax.integrate.Clock.forced`), and steps never go below ``dt_min``, so a
     jump in the vector field (the controller's torque jumps where a pair's distance crosses
-    ``R``: ``V_ij`` is C¹ there, not C²) is stepped over instead of stalling the run; an escape
-    still ends as diverged, or as stalled by ``escape_windows``. diffrax's ``force_dtmin``
-    makes the same choice.
+    ``R``: ``V_ij`` is C¹ there, not C²) is stepped over instead of stalling the run. Eight
+    forced steps in a row (:data:`~regionreach_jax.integrate.FORCED_IN_A_ROW`) stop it as
+    stalled: an escape, or stiffness the pair cannot pass. diffrax's ``force_dtmin`` makes
+    the same choice, without that stop.
     """
 
     rtol: float = 1e-6

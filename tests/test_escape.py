@@ -146,7 +146,7 @@ def test_the_paper_escape_stays_an_escape_under_the_recheck(paper):
     result = rr.simulate(paper.replace(t_final=1.3), recheck=True)
     m = result.metrics
     assert m["status"] == m["rk4_status"] == "diverged" and result.config.integrator == "rk4"
-    # Forced through dt_min, the escape blows the state past the threshold (diverged at 1.167 s).
+    # Forced through dt_min step after step, the escape stalls (measured: 1.1651 s).
     assert m["recheck_status"] in ("diverged", "stalled") and 1.1 <= m["recheck_event_time"] <= 1.25
     assert "tsit5 also stops (" in m["verdict"] and "the stop is the controller's" in m["verdict"]
 
@@ -164,7 +164,23 @@ def test_forced_steps_pass_the_torques_jump_where_a_pair_crosses_R():
         **{f"options.{k}": v for k, v in sw.RECHECK_DEFAULTS.items()}
     )
     forced = rr.simulate(member).metrics
-    assert forced["completed"] and forced["forced_steps"] >= 1
+    assert forced["completed"] and 1 <= forced["forced_steps"] < 8
     stalled = rr.simulate(member.replace(**{"options.force_dt_min": False})).metrics
     assert stalled["status"] == "stalled" and 8.11 < stalled["event_time"] < 8.12
     assert stalled["forced_steps"] == 0 and stalled["event_step_size"] < 1e-10
+
+
+def test_regionreach_simulate_rechecks_by_default_and_writes_both_verdicts(tmp_path):
+    import json
+
+    from regionreach_jax import cli
+
+    path = tmp_path / "stiff.toml"
+    rr.preset("paper-stabilized").replace(t_final=0.3, **STIFF).save(path)
+    assert cli.main(["simulate", str(path), "--out", str(tmp_path / "re"), "--quiet"]) == 0
+    m = json.loads((tmp_path / "re" / "metrics.json").read_text())
+    assert m["status"] == "completed" and m["rk4_status"] == "diverged" and m["rechecked"]
+    assert "recheck: RK4 diverged" in (tmp_path / "re" / "summary.txt").read_text()
+    assert cli.main(["simulate", str(path), "--out", str(tmp_path / "no"), "--quiet", "--no-recheck"]) == 0
+    m = json.loads((tmp_path / "no" / "metrics.json").read_text())
+    assert m["status"] == "diverged" and "rechecked" not in m
