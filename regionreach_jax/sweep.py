@@ -498,7 +498,7 @@ def run_members(
     batch = jax.tree.leaves(params)[-1].shape[-1]
     mesh, size, block = _member_layout(batch, block_size)
     params = _on_mesh(_pad_members(params, size), mesh)
-    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active))
+    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active), mesh)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
@@ -529,13 +529,15 @@ def _on_mesh(params: Params, mesh) -> Params:
     )
 
 
-def _started(cfg: Config, params: Params, frozen) -> integrate.Carry:
-    """The starting carry of ``params``' members, ``frozen`` ones (padding) stopped."""
-    carry = integrate.start(params, cfg=cfg)
-    sharding = carry.monitors.status.sharding
-    carry = integrate.freeze(carry, frozen)
-    status = jax.device_put(carry.monitors.status, sharding)
-    return dataclasses.replace(carry, monitors=dataclasses.replace(carry.monitors, status=status))
+def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
+    """The starting carry of ``params``' members, ``frozen`` ones (padding) stopped, laid out
+    as :func:`_ensemble_segment` returns it: the first segment then runs the same compiled
+    program as the others (measured: a carry as ``start`` lays it out compiled every sweep's
+    segment twice)."""
+    carry = integrate.freeze(integrate.start(params, cfg=cfg), frozen)
+    return jax.tree.map(
+        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, True))), carry
+    )
 
 
 @jax.jit
@@ -567,7 +569,7 @@ def run_queue(
     waiting = list(range(active))
     member_of = np.array([waiting.pop(0) if waiting else -1 for _ in range(size)])
     slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-    carry = _started(cfg, slot_params, member_of < 0)
+    carry = _started(cfg, slot_params, member_of < 0, mesh)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     results: dict[int, dict] = {}
@@ -583,7 +585,7 @@ def run_queue(
         refill = done & (member_of >= 0)
         if refill.any():
             slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-            fresh = _started(cfg, slot_params, member_of < 0)
+            fresh = _started(cfg, slot_params, member_of < 0, mesh)
             restarted = _refilled(fresh, carry, jnp.asarray(refill))
             # Keep the carry's layout: another sharding would compile the segment again.
             carry = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), restarted, carry)
