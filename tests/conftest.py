@@ -45,6 +45,14 @@ SHORT = 0.1  # seconds of simulated time in unit tests (100 RK4 steps)
 PAPER_ESCAPE_BAND = (0.97, 1.05)
 
 
+STIFF = {  # paper-stabilized gains that leave RK4's stability region within a few steps (dt |λ| ≈ 1e4)
+    "gains.K": [42.3, 52.7],
+    "gains.Gamma": [24.4, 0.17, 4.1, 1.8],
+    "gains.beta0": 6.43,
+    "modifications.estimator_kappa": 1.54,
+}
+
+
 def in_escape_band(t) -> bool:
     low, high = PAPER_ESCAPE_BAND
     return t is not None and low <= float(t) <= high

@@ -6,9 +6,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
-from conftest import ROOT
+from conftest import ROOT, STIFF
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -106,18 +105,9 @@ def test_escape_windows_must_be_a_non_negative_integer(paper):
     assert paper.replace(**{"options.escape_windows": 3}).config().control.escape_windows == 0  # RK4
     adaptive = paper.replace(**ESCAPING, **{"options.escape_windows": 3})
     assert adaptive.config().control.escape_windows == 3
-    assert np.isnan(rr.simulate(paper.replace(t_final=0.01)).metrics["escape_time"] or np.nan)
+    assert rr.simulate(paper.replace(t_final=0.01)).metrics["escape_time"] is None  # no stall
     with pytest.raises(ValueError, match="options.force_dt_min: expected true or false"):
         paper.replace(**{"options.force_dt_min": 1})
-
-
-KAPPA = "modifications.estimator_kappa"
-STIFF = {  # RK4 at dt = 1e-3 leaves its stability region within a few steps (dt |λ| ≈ 1e4)
-    "gains.K": [42.3, 52.7],
-    "gains.Gamma": [24.4, 0.17, 4.1, 1.8],
-    "gains.beta0": 6.43,
-    "modifications.estimator_kappa": 1.54,
-}
 
 
 def test_a_stopped_rk4_run_rechecked_by_simulate_says_both_verdicts(paper_short):

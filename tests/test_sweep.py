@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import STIFF
 
 import regionreach_jax as rr
 from regionreach_jax import sweep as sw
@@ -286,12 +287,6 @@ def test_killed_sweep_resumes_without_losing_or_repeating(tmp_path):
 
 
 KAPPA = "modifications.estimator_kappa"
-STIFF = {  # RK4 at dt = 1e-3 leaves its stability region within a few steps (dt |λ| ≈ 1e4)
-    "gains.K": [42.3, 52.7],
-    "gains.Gamma": [24.4, 0.17, 4.1, 1.8],
-    "gains.beta0": 6.43,
-    "modifications.estimator_kappa": 1.54,
-}
 
 
 def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys):
