@@ -99,9 +99,9 @@ says otherwise.
 of its steps in a row covered less time each than the one before; without it, an escape whose
 steps shrink like ``(t* - t)^p`` with ``p > 1`` crawls toward ``dt_min`` for hundreds of
 thousands of attempts (measured on the literal model's η × γ map). ``force_dt_min``: a step at
-``dt_min`` goes through, so a jump in the vector field (the torque jumps where a pair's distance
-crosses ``R``) no longer stalls a healthy run (it did 2 of the first 512 members of
-``sweeps/stabilized_random.toml``); an escape still stops, as diverged or by the watch."""
+``dt_min`` goes through, so a jump in the vector field (one robot's torque jumping by about 100)
+no longer stalls a healthy run (2 of the first 512 members of ``sweeps/stabilized_random.toml``
+stalled without it); an escape still stops, by 8 forced steps in a row or by the watch."""
 
 
 def recheck_options(value, base: Scenario) -> dict | None:

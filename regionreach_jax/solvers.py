@@ -265,8 +265,8 @@ class StepControl:
 
     ``force_dt_min``: a step tried at ``dt_min`` is accepted whatever its error (counted in
     :attr:`~regionreach_jax.integrate.Clock.forced`), and steps never go below ``dt_min``, so a
-    jump in the vector field (the controller's torque jumps where a pair's distance crosses
-    ``R``: ``V_ij`` is C¹ there, not C²) is stepped over instead of stalling the run. Eight
+    jump in the vector field (measured: one robot's torque jumping by about 100 in a stabilised
+    sweep member) is stepped over instead of stalling the run. Eight
     forced steps in a row (:data:`~regionreach_jax.integrate.FORCED_IN_A_ROW`) stop it as
     stalled: an escape, or stiffness the pair cannot pass. diffrax's ``force_dtmin`` makes
     the same choice, without that stop.

@@ -141,12 +141,11 @@ def test_the_paper_escape_stays_an_escape_under_the_recheck(paper):
     assert "tsit5 also stops (" in m["verdict"] and "the stop is the controller's" in m["verdict"]
 
 
-def test_forced_steps_pass_the_torques_jump_where_a_pair_crosses_R():
-    """A healthy stabilised member (no. 267 of ``sweeps/stabilized_random.toml``): where a
-    pair's distance crosses R at t = 8.1127 s the torque jumps by about 100 (``V_ij`` is C¹
-    there, not C²). At atol 1e-10 tsit5's step halves toward the jump until it falls below
-    dt_min = 1e-10 and the run stalls; forced through at dt_min, the run completes. Here:
-    the jump, then the two ways through it."""
+def test_forced_steps_pass_a_jump_of_the_torque():
+    """A healthy stabilised member (no. 267 of ``sweeps/stabilized_random.toml``): at
+    t = 8.1127 s robot 6's torque jumps by about 108 (the vector field evaluated on either
+    side, measured). At atol 1e-10 tsit5's step halves toward the jump until it falls below
+    dt_min = 1e-10 and the run stalls; forced through at dt_min, the run completes."""
     from regionreach_jax import sweep as sw
 
     spec = sw.load_sweep(ROOT / "sweeps" / "stabilized_random.toml")
