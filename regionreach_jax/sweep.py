@@ -1191,7 +1191,8 @@ def _member_row(spec: SweepSpec, index: int, m: dict) -> dict:
 def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> list[dict]:
     """The result rows of members ``indices`` (run as one batch of ``chunk`` members: one
     shape, one compile). With ``spec.recheck`` the members that stopped under RK4 are rerun,
-    batched the same way, with the adaptive integrator, and its verdict becomes ``status``."""
+    through a queue of member slots (:func:`run_queue`), with the adaptive integrator, and its
+    verdict becomes ``status``."""
     cfg = spec.base.config()
     padded = indices + [indices[0]] * (chunk - len(indices))
     params = member_params(spec, padded, dtype)
