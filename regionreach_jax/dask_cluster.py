@@ -70,7 +70,13 @@ def local_cluster(workers: int, *, devices_per_worker: int | None = None, cache=
     env = worker_environment(per_worker, cache)
     spawn_env = {**dask.config.get("distributed.nanny.pre-spawn-environ"), **env}
     options = {"dashboard_address": None, "silence_logs": logging.ERROR, **options}
-    with dask.config.set({"distributed.nanny.pre-spawn-environ": spawn_env}):
+    # A worker holds only the chunk it runs (the default, 1.1, queues a second one there),
+    # so a worker's death takes no waiting chunk with it.
+    config = {
+        "distributed.nanny.pre-spawn-environ": spawn_env,
+        "distributed.scheduler.worker-saturation": 1.0,
+    }
+    with dask.config.set(config):
         return distributed.LocalCluster(
             n_workers=workers, threads_per_worker=1, processes=True, env=env, **options
         )

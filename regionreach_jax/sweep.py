@@ -1068,18 +1068,37 @@ def _run_here(spec: SweepSpec, p: Plan, chunk_ids, *, claims: bool, max_chunks, 
 
 
 def _run_on(executor, spec: SweepSpec, p: Plan, bar) -> dict[int, str]:
-    """Submit every pending chunk to ``executor``; returns the failures (chunk id -> error)."""
+    """Submit every pending chunk to ``executor``; returns the failures (chunk id -> error).
+
+    A worker that dies takes every chunk it held with it, so a poison chunk can fail a
+    healthy one that happened to wait on the same worker: chunks lost that way are rerun one
+    at a time, where a death names only the chunk that caused it. A chunk whose record is on
+    disk is done, whatever its future says (its worker died after writing it)."""
     tasks = {c: spec.subset(p.members(c)[0], p.members(c)[-1] + 1) for c in p.pending}
     futures = {executor.submit(chunk_task, task, p.out, c): c for c, task in tasks.items()}
-    failures = {}
+    errors = {}
     for future in concurrent.futures.as_completed(futures):
         c = futures[future]
         try:
             future.result()
         except Exception as err:  # a worker's error or its death: the other chunks go on
-            failures[c] = f"{type(err).__name__}: {err}"
+            errors[c] = err
         bar.update(len(p.members(c)))
-    return failures
+    lost = [c for c, err in sorted(errors.items()) if type(err).__name__ in WORKER_DEATHS]
+    if len(lost) > 1:  # a single lost chunk is the one that killed its workers
+        for c in (c for c in lost if not chunk_path(p.out, c).exists()):
+            try:
+                executor.submit(chunk_task, tasks[c], p.out, c).result()
+                del errors[c]
+            except Exception as err:  # noqa: BLE001 - this chunk's own failure now
+                errors[c] = err
+    failed = (c for c in errors if not chunk_path(p.out, c).exists())
+    return {c: f"{type(errors[c]).__name__}: {errors[c]}" for c in failed}
+
+
+WORKER_DEATHS = ("KilledWorker",)
+"""Errors an executor raises for a chunk whose worker died (Dask's name), not for an error of
+the chunk itself."""
 
 
 class _NoBar:

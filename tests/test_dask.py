@@ -1,6 +1,7 @@
 """Dask as the sweep engine, on localhost: equal tables, a killed worker, a killed driver,
 a poison chunk, and an unreachable scheduler. Tiny sweeps: compiles dominate."""
 
+import concurrent.futures
 import json
 import os
 import signal
@@ -142,6 +143,51 @@ def test_poison_chunk_fails_alone(sweep_file, reference, tmp_path):
     assert done.returncode == 0, done.stderr
     assert {name: _chunks(tmp_path)[name] for name in before} == before
     assert (tmp_path / "results.csv").read_bytes() == reference
+
+
+class KilledWorker(Exception):
+    """Named as Dask's error for a task whose worker died."""
+
+
+class _DyingWorkers(concurrent.futures.Executor):
+    """Runs each task here when it is submitted; ``before[c]`` times chunk ``c``'s worker dies
+    before running it (as a chunk queued behind a poison chunk does), ``after[c]`` times it
+    dies once the chunk's record is written."""
+
+    def __init__(self, before=(), after=()):
+        self.before, self.after, self.runs = dict(before), dict(after), {}
+
+    def submit(self, fn, *args):
+        future = concurrent.futures.Future()
+        if fn is not sw.chunk_task:
+            future.set_result(fn(*args))
+            return future
+        chunk = args[2]
+        if self.before.get(chunk, 0) > 0:
+            self.before[chunk] -= 1
+            future.set_exception(KilledWorker(f"chunk {chunk}'s worker died"))
+            return future
+        sw.run_chunk(*args)  # not chunk_task: this process' JAX set-up is the tests'
+        self.runs[chunk] = self.runs.get(chunk, 0) + 1
+        if self.after.get(chunk, 0) > 0:
+            self.after[chunk] -= 1
+            future.set_exception(KilledWorker(f"chunk {chunk}'s worker died after it"))
+        else:
+            future.set_result({})
+        return future
+
+
+def test_chunks_lost_beside_a_poison_chunk_rerun_alone(sweep_file, reference, tmp_path):
+    """Chunk 2 kills every worker; chunk 4 was lost with one of them, and chunk 5's worker
+    died after writing it: only chunk 2 is named, 4 runs once more, 5 is not repeated."""
+    spec = sw.load_sweep(sweep_file)
+    dying = _DyingWorkers(before={2: 99, 4: 1}, after={5: 1})
+    with pytest.raises(sw.ChunksFailed, match=r"1 of 6 chunks failed \(2\)") as failed:
+        sw.sweep(spec, tmp_path, chunk_size=1, executor=dying)
+    assert list(failed.value.failures) == [2] and "KilledWorker" in failed.value.failures[2]
+    assert dying.runs == {0: 1, 1: 1, 3: 1, 4: 1, 5: 1}
+    rows = sw.sweep(spec, tmp_path, chunk_size=1, executor=_DyingWorkers())
+    assert len(rows) == NUM_CHUNKS and (tmp_path / "results.csv").read_bytes() == reference
 
 
 def test_unreachable_scheduler_is_named_quickly():
