@@ -8,7 +8,7 @@ norm on both sides) over ``--t-final`` seconds:
   (the while loop ``simulate`` runs, one save at the end);
 * an ensemble of ``--members`` members (K spread over [5, 15]) with per-member steps:
   ``jax.vmap`` of ``diffeqsolve`` (diffrax's way: a batched while loop, the field vmapped,
-  member-major) against ``sweep.run_members`` (member-minor: the field written for a
+  member-major) against ``ensemble.run_members`` (member-minor: the field written for a
   trailing member axis, each member with its own step and time in the carry).
 
 Wall times after compile, median of ``--repeats`` interleaved runs, on one host device
@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import regionreach_jax as rr
-from regionreach_jax import controller, integrate, sweep
+from regionreach_jax import controller, ensemble, integrate
 
 
 def main(argv=None) -> dict:
@@ -90,7 +90,7 @@ def main(argv=None) -> dict:
 
     single_ours = jax.jit(ours)
     ensemble_diffrax = jax.jit(jax.vmap(lambda k: diffrax_solve(with_gain(params, k))))
-    member_params = sweep.stack_members(
+    member_params = ensemble.stack_members(
         [scenario.replace(**{"gains.K": [float(k)] * 2}).params() for k in gains]
     )
 
@@ -100,7 +100,7 @@ def main(argv=None) -> dict:
         f"ensemble of {args.members}: vmap(diffeqsolve)": lambda: jax.block_until_ready(
             ensemble_diffrax(jnp.asarray(gains))
         ),
-        f"ensemble of {args.members}: sweep.run_members": lambda: sweep.run_members(cfg, member_params),
+        f"ensemble of {args.members}: ensemble.run_members": lambda: ensemble.run_members(cfg, member_params),
     }
     for run in cases.values():  # compile
         run()

@@ -8,9 +8,9 @@ cost each, so a small step costs what its instruction count does, not its flops.
   ``integrate.rollout`` without saving rows; µs per accepted step.
 * ``tsit5`` (members 1): ``paper-stabilized`` with Tsit5 at rtol 1e-6 over 2 s, saving every
   0.01 s; µs per attempt.
-* ``rk4`` (members B): the ensemble engine (``sweep.run_members``) on B members of the paper
+* ``rk4`` (members B): the ensemble engine (``ensemble.run_members``) on B members of the paper
   preset (K_11 spread over [2.9, 3.1]) over 0.9 s; member-steps per second of the call.
-  Instructions: the loop body of one member block (``sweep.MEMBER_BLOCK`` members).
+  Instructions: the loop body of one member block (``ensemble.MEMBER_BLOCK`` members).
 * ``sweep_call`` (members B): the same B members through a whole in-process
   ``sweep.sweep()`` (parsing, member set-up, chunks written to a temporary folder).
 
@@ -84,6 +84,10 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import regionreach_jax as rr
 from regionreach_jax import integrate, sweep
+try:  # the ensemble engine; a checkout from before the split (the baseline) kept it in sweep.py
+    from regionreach_jax import ensemble
+except ImportError:
+    ensemble = sweep
 sys.path.insert(0, sys.argv[2])
 from step_cost import loop_body_counts
 
@@ -138,8 +142,8 @@ sweep_file = {"base": "paper", "overrides": {"t_final": 0.9},
 spec = sweep.parse_sweep(sweep_file)
 cfg = spec.base.config()
 params = sweep.member_params(spec, range(members), jnp.float64)
-seconds = timed(lambda: sweep.run_members(cfg, params), 3)
-block = sweep.member_params(spec, range(min(members, sweep.MEMBER_BLOCK)), jnp.float64)
+seconds = timed(lambda: ensemble.run_members(cfg, params), 3)
+block = sweep.member_params(spec, range(min(members, ensemble.MEMBER_BLOCK)), jnp.float64)
 block_run = jax.jit(lambda p: integrate.rollout(cfg, p, save=False)[0]).lower(block).compile()
 floor = attempt_flops(cfg, block) / block.gamma.shape[-1] / peak / cfg.num_robots * 1e9
 rows.append(dict(kind="rk4", members=members, **loop_body_counts(block_run.as_text()),

@@ -7,9 +7,9 @@ running: stopped members would make the ensemble look faster than it is).
 
     python benchmarks/sweep_throughput.py [--batches 1 64 1024 4096] [--f32] [--json PATH]
 
-"vmap" in the table is the batched ensemble (``sweep.run_members``): members laid out
+"vmap" in the table is the batched ensemble (``ensemble.run_members``): members laid out
 member-minor (the physics is written for trailing member axes), split over the host devices
-with ``shard_map`` and stepped in cache-sized blocks of ``sweep.MEMBER_BLOCK`` members.
+with ``shard_map`` and stepped in cache-sized blocks of ``ensemble.MEMBER_BLOCK`` members.
 "loop" calls the jitted single rollout once per member. Each figure is the best of
 ``--repeats`` timed runs, the same for both.
 
@@ -32,7 +32,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import regionreach_jax as rr  # noqa: E402
-from regionreach_jax import integrate, sweep  # noqa: E402
+from regionreach_jax import ensemble, integrate, sweep  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from numpy_reference import NumpyClosedLoop  # noqa: E402
@@ -74,15 +74,15 @@ def main(argv=None) -> dict:
         )
         params = sweep.member_params(spec, range(B), dtype)
         t0 = time.perf_counter()
-        batched = sweep.run_members(cfg, params)  # compiles, then runs
+        batched = ensemble.run_members(cfg, params)  # compiles, then runs
         first_s = time.perf_counter() - t0
-        vmap_s = best_time(lambda p=params: sweep.run_members(cfg, p), args.repeats)
+        vmap_s = best_time(lambda p=params: ensemble.run_members(cfg, p), args.repeats)
         compile_s = first_s - vmap_s
         assert bool(batched["completed"].all()), "every benchmark member must run the whole horizon"
         vmap_rate = B * cfg.num_steps / vmap_s
         loop_rate = None
         if B in args.loop_batches:
-            singles = [sweep.select_member(params, i) for i in range(B)]
+            singles = [ensemble.select_member(params, i) for i in range(B)]
             jax.block_until_ready(single(singles[0]))
             loop_s = best_time(
                 lambda ps=singles: [jax.block_until_ready(single(p)) for p in ps], args.repeats

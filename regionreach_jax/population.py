@@ -28,8 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import ensemble, metrics
 from . import members as members_lib
-from . import metrics
 from . import sweep as sweep_lib
 from .controller import Config, Params
 from .simulation import fig1_claims
@@ -186,7 +186,7 @@ def broadcast_members(params: Params, size: int) -> Params:
 
 
 def _member_spec(leaf):
-    return sweep_lib._member_spec(leaf, False)
+    return ensemble._member_spec(leaf, False)
 
 
 @functools.partial(
@@ -235,7 +235,7 @@ def _population_loss(
         def for_blocks(leaf):
             return (
                 split(leaf)
-                if sweep_lib._is_member_leaf(leaf)
+                if ensemble._is_member_leaf(leaf)
                 else jnp.broadcast_to(leaf, (count,) + leaf.shape)
             )
 
@@ -278,7 +278,7 @@ class Engine:
         frozen = np.zeros(self.size, bool) if frozen is None else np.asarray(frozen, bool)
         padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.size, bool)])
         values, terms, grads = _population_loss(
-            sweep_lib._pad_members(u, self.padded),  # copies of the last member
+            ensemble._pad_members(u, self.padded),  # copies of the last member
             self.base,
             padded_frozen,
             cfg=self.cfg,
@@ -298,15 +298,15 @@ class Engine:
 
 def evaluate(spec: TuneSpec, values: dict, dtype, *, t_final: float | None = None) -> list[dict]:
     """Each member's metrics and Fig. 1 claims, from one batched forward run of the sweep
-    engine (``sweep.run_members``); ``t_final`` overrides the horizon (the 30 s check)."""
+    engine (``ensemble.run_members``); ``t_final`` overrides the horizon (the 30 s check)."""
     scenario = spec.base if t_final is None else spec.base.replace(t_final=t_final)
     size = next(iter(values.values())).shape[-1]
     columns = {key: np.moveaxis(np.asarray(v), -1, 0) for key, v in values.items()}
     params = members_lib.build(scenario, columns, dtype)
     if params is None:  # a key that is not laid into one leaf: resolve each member
         members = [scenario.replace(**member_values(values, m)) for m in range(size)]
-        params = sweep_lib.stack_members([m.params(dtype) for m in members])
-    batched = sweep_lib.run_members(scenario.config(), params)
+        params = ensemble.stack_members([m.params(dtype) for m in members])
+    batched = ensemble.run_members(scenario.config(), params)
     out = []
     for m in range(size):
         row = metrics.to_python(

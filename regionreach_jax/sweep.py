@@ -6,26 +6,21 @@ cartesian product of the axes (``grid``), their i-th values (``zip``) or ``sampl
 draws (``random``). Initial conditions can be one more axis: seeded perturbations of x0 and
 v0, each kept more than r apart.
 
-Every member differs from the others only in array values (``Params``), so the whole sweep
-compiles once. Members run in chunks, laid out member-minor, split over the local devices
-with ``shard_map`` and stepped in cache-sized blocks (see :func:`run_members`).
-
-A sweep with an output folder runs in three steps that may happen in different processes
-or on different hosts: :func:`plan` (the folder's state and pending chunks), :func:`run_chunk`
-(one chunk, idempotent, published exclusively) and :func:`collect` (``results.csv``). An
+This module holds the sweep file, its members and their result rows; the rest lives below
+it: every member differs from the others only in array values (``Params``), so a chunk of
+members runs as one compiled ensemble (:mod:`ensemble`); a sweep with an output folder is
+planned, published chunk by chunk and collected there (:mod:`chunks`), and its chunks run
+in this process, on an executor (Dask) or as a Slurm share (:mod:`executors`). An
 interrupted sweep rerun with the same folder skips finished chunks and ends with the same
-table; :func:`sweep` runs all three here, or hands the chunks to an executor (Dask).
-A member that diverges or crosses the barrier is frozen and reported; it never spoils the
-other members of its chunk, and a chunk whose members have all stopped stops stepping.
+table. A member that diverges or crosses the barrier is frozen and reported; it never
+spoils the other members of its chunk, and a chunk whose members have all stopped stops
+stepping.
 """
 
 from __future__ import annotations
 
-import concurrent.futures
-import csv
 import dataclasses
 import functools
-import hashlib
 import itertools
 import json
 import math
@@ -33,19 +28,37 @@ import os
 import pathlib
 import signal
 import socket
-import threading
 import time
 import tomllib
-import uuid
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import executors, integrate, metrics, simulation
 from . import graph as graph_lib
-from . import integrate, metrics, simulation
 from . import members as members_lib
-from .controller import Config, Params
+from .chunks import (
+    ChunksFailed,
+    Plan,
+    check_state,
+    chunk_members,
+    chunk_path,
+    chunk_size_for,
+    collect,
+    device_layout,
+    folder_state,
+    host_devices,
+    plan,
+    present_rows,
+    publish,
+    read_state,
+    sweep_digest,
+    write_table,
+)
+from .controller import Params
+from .ensemble import member_block, metric_rows, run_members, run_queue, stack_members
+from .executors import slurm_process
 from .scenario import PRESETS, Scenario, load_scenario, preset
 
 MODES = ("grid", "zip", "random")
@@ -359,275 +372,6 @@ def _resolved_member_params(spec: SweepSpec, indices, dtype) -> Params:
     return stack_members(stacked)
 
 
-def stack_members(members: list[Params]) -> Params:
-    """Stack single-run ``Params`` into one member-minor ensemble (``[..., B]`` float leaves)."""
-
-    def stack(*leaves):
-        if jnp.issubdtype(leaves[0].dtype, jnp.integer):
-            if any(not np.array_equal(leaf, leaves[0]) for leaf in leaves[1:]):
-                raise ValueError("members must share the communication graph's edges (only weights may vary)")
-            return leaves[0]
-        # Stack on the host: a jitted stack of thousands of operands takes minutes to compile.
-        return jnp.asarray(np.stack([np.asarray(leaf) for leaf in leaves], axis=-1), dtype=leaves[0].dtype)
-
-    return jax.tree.map(stack, *members)
-
-
-def select_member(params: Params, index: int) -> Params:
-    """The single-run ``Params`` of member ``index`` of a member-minor ensemble."""
-    return jax.tree.map(
-        lambda leaf: leaf if jnp.issubdtype(leaf.dtype, jnp.integer) else leaf[..., index], params
-    )
-
-
-MEMBER_BLOCK = 32
-"""Members one CPU core steps together. Per member, a member-minor step costs least from
-about 16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
-block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays in the
-core's caches. Larger device batches run as a loop over blocks."""
-
-MEMBER_BLOCKS = {"cpu": MEMBER_BLOCK}
-"""Member block per backend. A backend not named here (a GPU) steps a device's whole share
-of a chunk as one block: its cost is per kernel launch, and a loop over blocks only
-multiplies the launches. ``REGIONREACH_MEMBER_BLOCK=K`` overrides it (recorded in the
-sweep's device layout, so a folder is never continued with another block)."""
-
-
-def member_block(per_device: int, backend: str | None = None) -> int:
-    """Members stepped together on one device of ``backend`` (default: JAX's), at most
-    ``per_device``."""
-    override = os.environ.get("REGIONREACH_MEMBER_BLOCK", "")
-    if override:
-        if not override.isdigit() or int(override) < 1:
-            raise ValueError(f"REGIONREACH_MEMBER_BLOCK: expected a positive integer, got {override!r}")
-        block = int(override)
-    else:
-        block = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
-    return max(1, min(block, per_device))
-
-
-def _is_member_leaf(leaf) -> bool:
-    """Float leaves of ``Params`` carry the member axis; integer ones (graph edges) are shared."""
-    return not jnp.issubdtype(leaf.dtype, jnp.integer)
-
-
-def _member_spec(leaf, batched_ints: bool):
-    """Partition spec along the trailing member axis (shared structure leaves replicated;
-    every carry leaf, integer ones included, is per member: ``batched_ints``)."""
-    if not batched_ints and not _is_member_leaf(leaf):
-        return jax.sharding.PartitionSpec()
-    return jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
-
-
-@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh"))
-def _ensemble_segment(params: Params, carry: integrate.Carry, *, cfg: Config, blocks, block_size, mesh):
-    """``blocks`` saved blocks of a member-minor ensemble: each device steps its own members
-    (``shard_map``: no collective, so a device whose members have all stopped skips ahead on
-    its own), ``block_size`` members at a time (``lax.map`` over member blocks)."""
-    segment = integrate.make_segment(cfg, blocks, save=False)
-
-    def local(params, carry):
-        size = carry.monitors.status.shape[-1]
-        count = size // block_size
-
-        def split(leaf):  # [..., size] -> [count, ..., block_size]
-            return jnp.moveaxis(leaf.reshape(leaf.shape[:-1] + (count, block_size)), -2, 0)
-
-        def merge(leaf):
-            return jnp.moveaxis(leaf, 0, -2).reshape(leaf.shape[1:-1] + (size,))
-
-        def for_blocks(leaf):  # shared structure (graph edges, a few ints) is repeated per block
-            return split(leaf) if _is_member_leaf(leaf) else jnp.broadcast_to(leaf, (count,) + leaf.shape)
-
-        def run_block(block):
-            return segment(*block)[0]
-
-        blocks_in = (jax.tree.map(for_blocks, params), jax.tree.map(split, carry))
-        return jax.tree.map(merge, jax.lax.map(run_block, blocks_in))
-
-    specs = (
-        jax.tree.map(lambda leaf: _member_spec(leaf, False), params),
-        jax.tree.map(lambda leaf: _member_spec(leaf, True), carry),
-    )
-    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=specs[1], check_vma=False)(params, carry)
-
-
-def _pad_members(params: Params, total: int) -> Params:
-    """Repeat the last member up to ``total`` members (padding is sliced off the results)."""
-
-    def pad(leaf):
-        if not _is_member_leaf(leaf) or leaf.shape[-1] == total:
-            return leaf
-        extra = jnp.repeat(leaf[..., -1:], total - leaf.shape[-1], axis=-1)
-        return jnp.concatenate([leaf, extra], axis=-1)
-
-    return jax.tree.map(pad, params)
-
-
-def run_members(
-    cfg: Config,
-    params: Params,
-    *,
-    segments: int = 10,
-    block_size: int | None = None,
-    stiffness: bool = False,
-    active: int | None = None,
-) -> dict:
-    """Run a member-minor ensemble to the end (or until every member stopped).
-
-    The physics is written for trailing ensemble axes, so this is the single-run code with
-    wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Members are split
-    evenly over the local devices and stepped ``block_size`` at a time (default
-    :func:`member_block`: 32 on a CPU, a device's whole share elsewhere; padded with copies of
-    the last member where the count does not divide). Stopped members are frozen; a block
-    whose members have all stopped skips its remaining steps, and the host stops stepping
-    once every member has stopped.
-
-    Adaptive integrators run through the same code: every member keeps its own time and step
-    size and finishes on its own (a member block's wall time is its slowest member's).
-
-    ``active``: only the first ``active`` members matter (the caller padded the rest); padding
-    members, the caller's and the device split's, start frozen, so a block of padding costs
-    nothing.
-
-    Returns:
-      metrics with a trailing member axis (one entry per member given); with ``stiffness``
-      also ``stiffness_hint``, ``dt`` times the Jacobian's estimated spectral radius at each
-      member's last good state (:func:`integrate.stiffness_hint`).
-    """
-    batch = jax.tree.leaves(params)[-1].shape[-1]
-    mesh, size, block = _member_layout(batch, block_size)
-    params = _on_mesh(_pad_members(params, size), mesh)
-    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active), mesh)
-    total = integrate.num_blocks(cfg)
-    blocks = -(-total // min(segments, total))
-    for _ in range(-(-total // blocks)):
-        carry = _ensemble_segment(params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
-        # Reading the flags blocks: no pile-up of dispatched segments.
-        if bool(jnp.all(integrate.finished(cfg, carry))):
-            break
-    summary = metrics.summarize_jit(params, carry, cfg=cfg)
-    if stiffness:
-        summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
-    return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
-
-
-def _member_layout(batch: int, block_size: int | None = None):
-    """``(mesh, size, block)`` for ``batch`` members: the local devices (one member each if
-    fewer), ``size`` members in all (padded to whole blocks on every device), ``block`` per
-    member block."""
-    devices = jax.local_devices()[:batch]  # fewer members than devices: one each
-    per_device = -(-batch // len(devices))
-    block = min(block_size, per_device) if block_size else member_block(per_device)
-    per_device = -(-per_device // block) * block
-    return jax.sharding.Mesh(np.array(devices), ("members",)), per_device * len(devices), block
-
-
-def _on_mesh(params: Params, mesh) -> Params:
-    return jax.tree.map(
-        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
-    )
-
-
-def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
-    """The starting carry of ``params``' members, ``frozen`` ones (padding) stopped, laid out
-    as :func:`_ensemble_segment` returns it: the first segment then runs the same compiled
-    program as the others (measured: a carry as ``start`` lays it out compiled every sweep's
-    segment twice)."""
-    carry = integrate.freeze(integrate.start(params, cfg=cfg), frozen)
-    return jax.tree.map(
-        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, True))), carry
-    )
-
-
-@jax.jit
-def _take_members(params: Params, members) -> Params:
-    """``params`` of the members ``members`` (indices along the member axis)."""
-    return jax.tree.map(lambda leaf: leaf[..., members] if _is_member_leaf(leaf) else leaf, params)
-
-
-@jax.jit
-def _refilled(fresh: integrate.Carry, carry: integrate.Carry, slots) -> integrate.Carry:
-    """``carry`` with the member slots ``slots`` (a mask) restarted from ``fresh``."""
-    return jax.tree.map(lambda a, b: jnp.where(slots, a, b), fresh, carry)
-
-
-def run_queue(
-    cfg: Config, params: Params, *, slots: int, segments: int = 10, active: int | None = None
-) -> dict:
-    """:func:`run_members` for members whose costs differ widely (the adaptive recheck):
-    ``slots`` member slots step at a time, and a slot whose member has finished takes the next
-    waiting member at the next segment's end, so a member block costs about its members'
-    mean, not its slowest member (a block of 32 costs what its slowest member does).
-
-    Each member takes the steps of its own run whatever its slot and its block-mates, so the
-    metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
-    """
-    batch = jax.tree.leaves(params)[-1].shape[-1]
-    active = batch if active is None else active
-    mesh, size, block = _member_layout(min(slots, active), None)
-    waiting = list(range(active))
-    member_of = np.array([waiting.pop(0) if waiting else -1 for _ in range(size)])
-    slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-    carry = _started(cfg, slot_params, member_of < 0, mesh)
-    total = integrate.num_blocks(cfg)
-    blocks = -(-total // min(segments, total))
-    results: dict[int, dict] = {}
-    while len(results) < active:
-        carry = _ensemble_segment(slot_params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
-        done = np.asarray(integrate.finished(cfg, carry)) & (member_of >= 0)
-        if not done.any():
-            continue
-        summary = jax.tree.map(np.asarray, metrics.summarize_jit(slot_params, carry, cfg=cfg))
-        for slot in np.flatnonzero(done):
-            results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
-            member_of[slot] = waiting.pop(0) if waiting else -1
-        refill = done & (member_of >= 0)
-        if refill.any():
-            slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-            fresh = _started(cfg, slot_params, member_of < 0, mesh)
-            restarted = _refilled(fresh, carry, jnp.asarray(refill))
-            # Keep the carry's layout: another sharding would compile the segment again.
-            carry = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), restarted, carry)
-    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
-
-
-def metric_rows(batched: dict, dt: float) -> list[dict]:
-    """One JSON-ready metrics dict per member (the member axis is the last)."""
-    batch = batched["status_code"].shape[-1]
-    return [metrics.to_python({k: v[..., i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
-
-
-CHUNK_CAPS = {"cpu": 1024}
-"""Most members per chunk per backend (others: 16,384): a chunk is the unit saved to disk and
-resumed, and on a CPU 1,024 members already take seconds to minutes per chunk."""
-
-
-def _memory_budget(backend: str) -> int:
-    """Bytes a chunk may use: the device's memory on an accelerator, free host RAM on a CPU."""
-    if backend != "cpu":
-        stats = jax.local_devices()[0].memory_stats() or {}
-        if "bytes_limit" in stats:
-            return int(stats["bytes_limit"])
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError):
-        return 4 << 30
-
-
-def default_chunk_size(
-    num_members: int, num_robots: int, num_devices: int, backend: str | None = None
-) -> int:
-    """Members per chunk from a memory budget (:func:`_memory_budget`): no trajectories are
-    kept, so a member costs its carry and the vmapped intermediates (all-pairs arrays of
-    ``N^2``); capped per backend (:data:`CHUNK_CAPS`)."""
-    backend = backend or jax.default_backend()
-    per_member = 64 * 8 * (num_robots**2 + 64 * num_robots)  # generous bytes estimate
-    cap = CHUNK_CAPS.get(backend, 16_384)
-    size = int(min(cap, max(num_devices, 0.25 * _memory_budget(backend) / per_member), num_members))
-    return max(num_devices, size - size % num_devices)
-
-
 COLUMNS_TAIL = (
     list(metrics.FLOAT_KEYS)
     + list(metrics.INT_KEYS)
@@ -645,236 +389,9 @@ def _axis_cell(value):
     return json.dumps(value) if isinstance(value, list) else value
 
 
-STATE_FILE = "sweep_state.json"
-CLAIM_LEASE_S = 120.0
-"""A claim on a chunk (processes sharing a folder without a scheduler) whose holder on
-another host has not refreshed it for this long is taken over; its holder refreshes it every
-quarter lease from a heartbeat thread. On the same host a claim is taken over once its
-process has died."""
 FAULT_ENV = "REGIONREACH_FAULT_KILL_CHUNKS"
 """Fault injection for the tests: a comma-separated list of chunk ids whose run SIGKILLs its
 own process (a poison chunk), as a segfault or the out-of-memory killer would."""
-
-
-class ChunksFailed(RuntimeError):
-    """Some chunks of a sweep raised or killed their worker; every other chunk is on disk.
-
-    Attributes:
-      failures: chunk id -> the error's text.
-    """
-
-    def __init__(self, out: pathlib.Path, failures: dict[int, str], num_chunks: int):
-        self.failures = dict(sorted(failures.items()))
-        lines = [f"chunk {c}: {text}" for c, text in self.failures.items()]
-        super().__init__(
-            f"{len(failures)} of {num_chunks} chunks failed ({_id_ranges(self.failures)}); the other "
-            f"{num_chunks - len(failures)} are written in {out}/chunks/, and rerunning the same command "
-            "retries only the failed ones:\n  " + "\n  ".join(lines)
-        )
-
-
-def _id_ranges(ids) -> str:
-    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
-    ids = sorted(ids)
-    spans, start = [], None
-    for k, c in enumerate(ids):
-        if start is None:
-            start = c
-        if k + 1 == len(ids) or ids[k + 1] != c + 1:
-            spans.append(f"{start}" if start == c else f"{start}-{c}")
-            start = None
-    return ", ".join(spans)
-
-
-def host_devices() -> dict:
-    """This process' devices, as a sweep's layout records them (an executor's workers are
-    asked for theirs before a sweep is planned)."""
-    return {"backend": jax.default_backend(), "local_devices": len(jax.local_devices())}
-
-
-def device_layout(chunk: int, backend: str, local_devices: int) -> dict:
-    """How :func:`run_members` lays a chunk of ``chunk`` members out on ``local_devices``
-    devices: the width of the member blocks one device steps together (what changes the
-    compiled program, and so the last digit of some results)."""
-    per_device = -(-chunk // min(local_devices, chunk))
-    return {
-        "backend": backend,
-        "local_devices": local_devices,
-        "member_block": member_block(per_device, backend),
-    }
-
-
-def _hash(text: str) -> str:
-    return hashlib.sha256(text.encode()).hexdigest()
-
-
-def sweep_digest(spec: SweepSpec) -> str:
-    """A hash of everything that defines a sweep's members: its file, the resolved base, the
-    recheck and initial-condition settings, and every axis value."""
-    if spec.digest is not None:
-        return spec.digest
-    h = hashlib.sha256()
-    head = {"source": spec.source, "recheck": spec.recheck, "ic": spec.ic, "members": spec.num_members}
-    h.update((spec.base.to_toml() + json.dumps(head, sort_keys=True)).encode())
-    for key, values in spec.axes.items():
-        h.update(key.encode())
-        try:  # numbers: their bytes (fast for a million members)
-            h.update(np.asarray(values, dtype=float).tobytes())
-        except (TypeError, ValueError):
-            h.update(json.dumps(values).encode())
-    return h.hexdigest()
-
-
-def _state(spec: SweepSpec, chunk: int, dtype_name: str, layout: dict) -> dict:
-    """The sweep state: what every chunk in a folder must have been computed with."""
-    sweep_hash = sweep_digest(spec)
-    setup = f"chunk={chunk} dtype={dtype_name} layout={json.dumps(layout, sort_keys=True)}"
-    return {
-        "fingerprint": _hash(sweep_hash + setup),
-        "sweep": sweep_hash,
-        "num_members": spec.num_members,
-        "chunk_size": chunk,
-        "num_chunks": -(-spec.num_members // chunk),
-        "dtype": dtype_name,
-        "layout": layout,
-    }
-
-
-def _check_state(previous: dict, wanted: dict, out: pathlib.Path) -> None:
-    if previous.get("fingerprint") == wanted["fingerprint"]:
-        return
-    if "layout" not in previous:
-        differences = ["an older version of regionreach_jax (another chunk format)"]
-    elif previous.get("sweep") != wanted["sweep"]:
-        differences = ["a different sweep file or base scenario"]
-    else:
-        differences = [
-            f"{name} {previous.get(key)} (here: {wanted[key]})"
-            for key, name in (("chunk_size", "chunk size"), ("dtype", "dtype"), ("layout", "device layout"))
-            if previous.get(key) != wanted[key]
-        ]
-    hint = ""
-    if previous.get("layout") != wanted["layout"]:
-        hint = (
-            "; results computed on different layouts can differ in the last digit, so they are "
-            "never mixed: give the same devices per process (XLA_FLAGS="
-            "--xla_force_host_platform_device_count=K, or --dask local:N)"
-        )
-    raise ValueError(
-        f"{out}: holds chunks of a different sweep setup: {', '.join(differences)}{hint}; "
-        "use another --out folder or the same settings"
-    )
-
-
-def _unique_tmp(path: pathlib.Path) -> pathlib.Path:
-    """A temporary name no other writer, on this host or another, can pick."""
-    return path.with_name(f".{path.name}.{socket.gethostname()}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-
-
-def _write_atomic(path: pathlib.Path, text: str) -> None:
-    """Replace ``path``'s content at once (readers see the old or the new text, never half)."""
-    tmp = _unique_tmp(path)
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def _publish(path: pathlib.Path, text: str) -> bool:
-    """Create ``path`` with ``text`` unless it exists; atomic, and only one of several
-    concurrent writers wins. Returns whether this call wrote it."""
-    tmp = _unique_tmp(path)
-    tmp.write_text(text)
-    try:
-        os.link(tmp, path)  # fails if path exists: exactly one writer
-        return True
-    except FileExistsError:
-        return False
-    except OSError:  # a filesystem without hard links: nearly as good
-        if path.exists():
-            return False
-        tmp.replace(path)
-        return True
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def chunk_path(out_dir, chunk_id: int) -> pathlib.Path:
-    return pathlib.Path(out_dir) / "chunks" / f"chunk_{chunk_id:05d}.json"
-
-
-def read_state(out_dir) -> dict:
-    """A planned sweep folder's state (chunk size, chunk count, dtype, device layout)."""
-    path = pathlib.Path(out_dir) / STATE_FILE
-    if not path.exists():
-        raise FileNotFoundError(f"{path} not found: not a sweep folder (`regionreach sweep FILE --out DIR`)")
-    return json.loads(path.read_text())
-
-
-@dataclasses.dataclass(frozen=True)
-class Plan:
-    """A sweep's output folder, ready for chunks (see :func:`plan`).
-
-    Attributes:
-      out: the folder.
-      state: what every chunk must be computed with (``chunk_size``, ``num_chunks``,
-        ``dtype``, ``layout``, ``fingerprint``), as saved in ``sweep_state.json``.
-      pending: ids of the chunks not on disk when planned.
-    """
-
-    out: pathlib.Path
-    state: dict
-    pending: tuple[int, ...]
-
-    @property
-    def num_chunks(self) -> int:
-        return self.state["num_chunks"]
-
-    def members(self, chunk_id: int) -> list[int]:
-        return _chunk_members(chunk_id, self.state["chunk_size"], self.state["num_members"])
-
-
-def _chunk_size(
-    spec: SweepSpec, chunk_size: int | None, local_devices: int, backend: str | None = None
-) -> int:
-    """The members per chunk: ``chunk_size``, or from memory; the base must be sweepable."""
-    cfg = spec.base.config()
-    if cfg.uses_neighbor_list:
-        raise ValueError(
-            "options.interactions: sweeps batch members on all pairs (neighbour lists are for single "
-            f"large runs); set options.interactions = 'all-pairs' for this {cfg.num_robots}-robot base"
-        )
-    chunk = chunk_size or default_chunk_size(spec.num_members, cfg.num_robots, local_devices, backend)
-    if chunk < 1:
-        raise ValueError(f"chunk_size: must be >= 1, got {chunk}")
-    return chunk
-
-
-def _chunk_members(chunk_id: int, chunk: int, num_members: int) -> list[int]:
-    return list(range(chunk_id * chunk, min((chunk_id + 1) * chunk, num_members)))
-
-
-def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None, devices: dict | None = None):
-    """Prepare ``out_dir`` for a sweep and list its pending chunks.
-
-    Writes the sweep state (``sweep_state.json``: chunk size, dtype, device layout and their
-    fingerprint), the sweep file and the resolved base scenario, each atomically; several
-    processes may plan the same folder at once. A folder that holds chunks of another setup
-    (another sweep, chunk size, dtype or device layout) is refused with the differences named.
-
-    ``devices``: ``{"backend", "local_devices"}`` of the processes that will run the chunks
-    (default: this one's, :func:`host_devices`).
-    """
-    dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
-    devices = devices or host_devices()
-    chunk = _chunk_size(spec, chunk_size, devices["local_devices"], devices["backend"])
-    wanted = _state(spec, chunk, dtype_name, device_layout(chunk, **devices))
-    out = pathlib.Path(out_dir)
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
-    if not _publish(out / STATE_FILE, json.dumps(wanted, indent=1)):
-        _check_state(read_state(out), wanted, out)
-    _write_atomic(out / "sweep.toml", spec.source)
-    _write_atomic(out / "base_scenario.toml", spec.base.to_toml())
-    pending = tuple(c for c in range(wanted["num_chunks"]) if not chunk_path(out, c).exists())
-    return Plan(out, wanted, pending)
 
 
 def _inject_fault(chunk_id: int) -> None:
@@ -906,9 +423,9 @@ def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError(f"{out} is a float64 sweep: enable jax_enable_x64 before running its chunks")
     chunk = state["chunk_size"]
-    _check_state(state, _state(spec, chunk, dtype.name, device_layout(chunk, **host_devices())), out)
+    check_state(state, folder_state(spec, chunk, dtype.name, device_layout(chunk, **host_devices())), out)
     _inject_fault(chunk_id)
-    indices = _chunk_members(chunk_id, chunk, spec.num_members)
+    indices = chunk_members(chunk_id, chunk, spec.num_members)
     start = time.perf_counter()
     rows = run_chunk_rows(spec, indices, chunk, dtype)
     record = {
@@ -919,7 +436,7 @@ def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
         "seconds": round(time.perf_counter() - start, 3),
         "rows": rows,
     }
-    written = _publish(path, json.dumps(record))
+    written = publish(path, json.dumps(record))
     return (record if written else json.loads(path.read_text())) | {"written": written}
 
 
@@ -935,170 +452,6 @@ def chunk_task(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
         compile_cache.enable()
     record = run_chunk(spec, out_dir, chunk_id)
     return {k: v for k, v in record.items() if k != "rows"}
-
-
-def collect(spec: SweepSpec | None, out_dir) -> list[dict]:
-    """Write ``results.csv`` from a sweep folder's chunks and return its rows, or raise an
-    error naming the missing chunks. ``spec`` (optional) must be the folder's sweep."""
-    out = pathlib.Path(out_dir)
-    state = read_state(out)
-    if spec is not None and state["sweep"] != sweep_digest(spec):
-        raise ValueError(f"{out}: holds chunks of a different sweep file or base scenario")
-    missing = [c for c in range(state["num_chunks"]) if not chunk_path(out, c).exists()]
-    if missing:
-        raise ValueError(
-            f"{out}: {len(missing)} of {state['num_chunks']} chunks missing "
-            f"(chunk ids {_id_ranges(missing)}); "
-            "run the processes that own them, or the sweep again with the same --out, to finish them"
-        )
-    rows = _present_rows(out, state)
-    write_table(rows, out / "results.csv")
-    return rows
-
-
-def _present_rows(out: pathlib.Path, state: dict) -> list[dict]:
-    paths = (chunk_path(out, c) for c in range(state["num_chunks"]))
-    return [row for path in paths if path.exists() for row in json.loads(path.read_text())["rows"]]
-
-
-class _Claims:
-    """Advisory claims on chunks for processes that share a folder without a scheduler, so
-    they split the work as it goes instead of by a fixed rule (no stragglers, no holes left
-    by a dead process). Correctness never rests on them: :func:`run_chunk` publishes
-    exclusively. A claim is ``chunk_NNNNN.claim``, created exclusively, holding its host and
-    pid; see :data:`CLAIM_LEASE_S` for when a claim is taken over."""
-
-    def __init__(self, out: pathlib.Path, lease: float = CLAIM_LEASE_S):
-        self.out, self.lease = out, lease
-        self.me = {"host": socket.gethostname(), "pid": os.getpid()}
-        self.held: set[int] = set()
-        self.lock = threading.Lock()
-        self.stop = threading.Event()
-        self.heartbeat = threading.Thread(target=self._refresh, daemon=True)
-        self.heartbeat.start()
-
-    def path(self, chunk_id: int) -> pathlib.Path:
-        return chunk_path(self.out, chunk_id).with_suffix(".claim")
-
-    def _refresh(self):
-        while not self.stop.wait(self.lease / 4):
-            with self.lock:
-                for c in self.held:
-                    self.path(c).touch()
-
-    def _stale(self, path: pathlib.Path) -> bool:
-        try:
-            holder = json.loads(path.read_text())
-            age = time.time() - path.stat().st_mtime
-        except (OSError, ValueError):  # just created (still empty) or just released
-            return False
-        if holder.get("host") == self.me["host"]:
-            if holder.get("pid") == os.getpid():  # a claim of an earlier process with our pid
-                return True
-            try:
-                os.kill(holder["pid"], 0)
-            except ProcessLookupError:
-                return True
-            except PermissionError:
-                pass
-            return False
-        return age > self.lease
-
-    def try_claim(self, chunk_id: int) -> bool:
-        path = self.path(chunk_id)
-        if path.exists() and self._stale(path):
-            grave = _unique_tmp(path)
-            try:
-                path.rename(grave)  # only one process takes a stale claim over
-                grave.unlink()
-            except FileNotFoundError:
-                return False
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            return False
-        with os.fdopen(fd, "w") as fh:
-            json.dump(self.me, fh)
-        with self.lock:
-            self.held.add(chunk_id)
-        return True
-
-    def release(self, chunk_id: int):
-        with self.lock:
-            self.held.discard(chunk_id)
-        self.path(chunk_id).unlink(missing_ok=True)
-
-    def close(self):
-        self.stop.set()
-        for c in list(self.held):
-            self.release(c)
-
-
-def _run_here(spec: SweepSpec, p: Plan, chunk_ids, *, claims: bool, max_chunks, bar) -> int:
-    """Run ``chunk_ids`` in this process; with ``claims``, chunks another live process has
-    claimed are left to it, and waited for at the end (or taken over if it dies). Returns
-    how many chunks this process wrote."""
-    claimer = _Claims(p.out) if claims else None
-    todo, written = list(chunk_ids), 0
-    try:
-        while todo:
-            waiting = []
-            for c in todo:
-                if chunk_path(p.out, c).exists():
-                    bar.update(len(p.members(c)))
-                    continue
-                if max_chunks is not None and written >= max_chunks:
-                    return written
-                if claimer is not None and not claimer.try_claim(c):
-                    waiting.append(c)
-                    continue
-                try:
-                    written += run_chunk(spec, p.out, c)["written"]
-                finally:
-                    if claimer is not None:
-                        claimer.release(c)
-                bar.update(len(p.members(c)))
-            todo = waiting
-            if todo:
-                time.sleep(0.2)
-    finally:
-        if claimer is not None:
-            claimer.close()
-    return written
-
-
-def _run_on(executor, spec: SweepSpec, p: Plan, bar) -> dict[int, str]:
-    """Submit every pending chunk to ``executor``; returns the failures (chunk id -> error).
-
-    A worker that dies takes every chunk it held with it, so a poison chunk can fail a
-    healthy one that happened to wait on the same worker: chunks lost that way are rerun one
-    at a time, where a death names only the chunk that caused it. A chunk whose record is on
-    disk is done, whatever its future says (its worker died after writing it)."""
-    tasks = {c: spec.subset(p.members(c)[0], p.members(c)[-1] + 1) for c in p.pending}
-    futures = {executor.submit(chunk_task, task, p.out, c): c for c, task in tasks.items()}
-    errors = {}
-    for future in concurrent.futures.as_completed(futures):
-        c = futures[future]
-        try:
-            future.result()
-        except Exception as err:  # a worker's error or its death: the other chunks go on
-            errors[c] = err
-        bar.update(len(p.members(c)))
-    lost = [c for c, err in sorted(errors.items()) if type(err).__name__ in WORKER_DEATHS]
-    if len(lost) > 1:  # a single lost chunk is the one that killed its workers
-        for c in (c for c in lost if not chunk_path(p.out, c).exists()):
-            try:
-                executor.submit(chunk_task, tasks[c], p.out, c).result()
-                del errors[c]
-            except Exception as err:  # noqa: BLE001 - this chunk's own failure now
-                errors[c] = err
-    failed = (c for c in errors if not chunk_path(p.out, c).exists())
-    return {c: f"{type(errors[c]).__name__}: {errors[c]}" for c in failed}
-
-
-WORKER_DEATHS = ("KilledWorker",)
-"""Errors an executor raises for a chunk whose worker died (Dask's name), not for an error of
-the chunk itself."""
 
 
 class _NoBar:
@@ -1147,9 +500,9 @@ def sweep(
     if out_dir is None:
         if process is not None or executor is not None:
             raise ValueError("process, executor: a sweep shared by processes needs an out_dir to meet in")
-        chunk = _chunk_size(spec, chunk_size, len(jax.local_devices()))
+        chunk = chunk_size_for(spec, chunk_size, len(jax.local_devices()))
         chunks = range(-(-spec.num_members // chunk))
-        members = (_chunk_members(c, chunk, spec.num_members) for c in chunks)
+        members = (chunk_members(c, chunk, spec.num_members) for c in chunks)
         return [row for ids in members for row in run_chunk_rows(spec, ids, chunk, dtype)]
     if process is not None and executor is not None:
         raise ValueError("process and executor: give one (an executor shares the chunks out itself)")
@@ -1166,35 +519,19 @@ def sweep(
         bar = tqdm(total=sum(len(p.members(c)) for c in share), desc="sweep", unit="member")
     try:
         if executor is not None:
-            failures = _run_on(executor, spec, p, bar)
+            arguments = {c: (spec.subset(p.members(c)[0], p.members(c)[-1] + 1), p.out, c) for c in p.pending}
+            failures = executors.run_on(executor, chunk_task, arguments, p, bar)
             if failures:
                 raise ChunksFailed(p.out, failures, p.num_chunks)
         else:
-            _run_here(spec, p, share, claims=process is None, max_chunks=max_chunks, bar=bar)
+            run = functools.partial(run_chunk, spec, p.out)
+            executors.run_here(run, p, share, claims=process is None, max_chunks=max_chunks, bar=bar)
     finally:
         bar.close()
     present = [c for c in range(p.num_chunks) if chunk_path(p.out, c).exists()]
     if (process is not None and process[1] > 1) or len(present) < p.num_chunks:
-        return _present_rows(p.out, p.state)
+        return present_rows(p.out, p.state)
     return collect(spec, p.out)
-
-
-SLURM_VARIABLES = ("SLURM_ARRAY_TASK_ID", "SLURM_ARRAY_TASK_MIN", "SLURM_ARRAY_TASK_COUNT")
-
-
-def slurm_process(environ=None) -> tuple[int, int]:
-    """``(index, count)`` of this Slurm job array task (``--process slurm``), from the array's
-    task id, minimum id, step and count; an error outside a job array."""
-    environ = os.environ if environ is None else environ
-    missing = [name for name in SLURM_VARIABLES if not environ.get(name)]
-    if missing:
-        raise ValueError(
-            f"--process slurm: {', '.join(missing)} not set: run it as a task of a Slurm job array "
-            "(sbatch --array=0-K ...), or give --process INDEX COUNT"
-        )
-    task, low, count = (int(environ[name]) for name in SLURM_VARIABLES)
-    step = int(environ.get("SLURM_ARRAY_TASK_STEP") or 1)
-    return (task - low) // step, count
 
 
 def _member_row(spec: SweepSpec, index: int, m: dict) -> dict:
@@ -1259,28 +596,6 @@ def recheck_summary(rows: list[dict]) -> dict:
     return {"rechecked": rechecked, "changed": changed, "transitions": changes}
 
 
-def write_table(rows: list[dict], path) -> None:
-    """``results.csv`` (and ``results.parquet`` when pyarrow is installed)."""
-    path = pathlib.Path(path)
-    columns = list(rows[0])
-    tmp = _unique_tmp(path)  # processes sharing a sweep may both write
-    with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=columns)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({k: ("" if row[k] is None else row[k]) for k in columns})
-    tmp.replace(path)
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError:
-        return
-    parquet = path.with_suffix(".parquet")
-    tmp = _unique_tmp(parquet)
-    pq.write_table(pa.Table.from_pylist(rows), tmp)
-    tmp.replace(parquet)
-
-
 def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", top: int = 5) -> list[str]:
     names = list(integrate.STATUS_NAMES.values())
     counts = {s: sum(r[STATUS_COLUMN] == s for r in rows) for s in names}
@@ -1309,6 +624,7 @@ def summary_lines(rows: list[dict], metric: str = "final_max_velocity_error", to
 
 __all__ = [
     "SweepSpec",
+    "write_table",
     "Plan",
     "ChunksFailed",
     "parse_sweep",

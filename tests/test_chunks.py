@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from regionreach_jax import cli
+from regionreach_jax import chunks, cli, executors
 from regionreach_jax import sweep as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05, "save_every": 10}}
@@ -100,7 +100,7 @@ def test_other_setups_are_refused_never_mixed(etas, tmp_path):
 
 def test_subset_carries_only_its_members(etas, reference):
     part = etas.subset(2, 4)
-    assert part.axes["gains.eta"] == [2.0, 4.0] and part.digest == sw.sweep_digest(etas)
+    assert part.axes["gains.eta"] == [2.0, 4.0] and part.digest == chunks.sweep_digest(etas)
     assert sw.run_chunk_rows(part, [2, 3], CHUNK, "float64") == reference[0][2:4]
 
 
@@ -138,10 +138,10 @@ def test_claims_share_chunks_and_survive_their_holders(etas, reference, tmp_path
 
 def test_slurm_array_index_and_count():
     env = {"SLURM_ARRAY_TASK_ID": "7", "SLURM_ARRAY_TASK_MIN": "3", "SLURM_ARRAY_TASK_COUNT": "3"}
-    assert sw.slurm_process(env | {"SLURM_ARRAY_TASK_STEP": "2"}) == (2, 3)
-    assert sw.slurm_process({**env, "SLURM_ARRAY_TASK_ID": "4"}) == (1, 3)
+    assert executors.slurm_process(env | {"SLURM_ARRAY_TASK_STEP": "2"}) == (2, 3)
+    assert executors.slurm_process({**env, "SLURM_ARRAY_TASK_ID": "4"}) == (1, 3)
     with pytest.raises(ValueError, match="SLURM_ARRAY_TASK_ID.* not set: run it as a task of a Slurm job"):
-        sw.slurm_process({"SLURM_JOB_ID": "12"})
+        executors.slurm_process({"SLURM_JOB_ID": "12"})
 
 
 @pytest.mark.parametrize(
@@ -156,7 +156,7 @@ def test_slurm_array_index_and_count():
     ],
 )
 def test_cli_rejects_bad_distribution_options(argv, message, tmp_path, monkeypatch, capsys):
-    for name in sw.SLURM_VARIABLES:
+    for name in executors.SLURM_VARIABLES:
         monkeypatch.delenv(name, raising=False)
     sweep_file = tmp_path / "s.toml"
     sweep_file.write_text('base = "paper"\n[axes]\n"gains.eta" = { values = [1.0] }\n')

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import regionreach_jax as rr
-from regionreach_jax import members
+from regionreach_jax import chunks, ensemble, members
 from regionreach_jax import sweep as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05}}
@@ -88,7 +88,7 @@ def test_any_direct_columns_equal_member_scenarios(values):
     columns = {key: [v[k] for v in values] for k, key in enumerate(keys)}
     built = members.build(base, columns, jnp.float64)
     scenarios = [base.replace(**{key: v[k] for k, key in enumerate(keys)}) for v in values]
-    assert_same_params(built, sw.stack_members([m.params(jnp.float64) for m in scenarios]))
+    assert_same_params(built, ensemble.stack_members([m.params(jnp.float64) for m in scenarios]))
 
 
 @pytest.mark.parametrize(
@@ -130,21 +130,21 @@ def test_a_sweep_member_that_breaks_a_joint_rule_is_named():
 
 def test_member_blocks_per_backend_and_the_override(monkeypatch):
     monkeypatch.delenv("REGIONREACH_MEMBER_BLOCK", raising=False)
-    assert sw.member_block(512, "cpu") == sw.MEMBER_BLOCK
-    assert sw.member_block(10, "cpu") == 10  # never wider than a device's share
-    assert sw.member_block(512, "gpu") == 512  # an accelerator steps its whole share at once
-    assert sw.device_layout(1024, "gpu", 2)["member_block"] == 512
+    assert ensemble.member_block(512, "cpu") == ensemble.MEMBER_BLOCK
+    assert ensemble.member_block(10, "cpu") == 10  # never wider than a device's share
+    assert ensemble.member_block(512, "gpu") == 512  # an accelerator steps its whole share at once
+    assert chunks.device_layout(1024, "gpu", 2)["member_block"] == 512
     monkeypatch.setenv("REGIONREACH_MEMBER_BLOCK", "8")
-    assert sw.member_block(512, "gpu") == 8 and sw.device_layout(64, "cpu", 2)["member_block"] == 8
+    assert ensemble.member_block(512, "gpu") == 8 and chunks.device_layout(64, "cpu", 2)["member_block"] == 8
     monkeypatch.setenv("REGIONREACH_MEMBER_BLOCK", "zero")
     with pytest.raises(ValueError, match="REGIONREACH_MEMBER_BLOCK: expected a positive integer"):
-        sw.member_block(4, "cpu")
+        ensemble.member_block(4, "cpu")
 
 
 def test_chunk_sizes_are_capped_per_backend():
-    assert sw.default_chunk_size(10**6, 8, 2, "cpu") == sw.CHUNK_CAPS["cpu"]
-    assert sw.default_chunk_size(10**6, 8, 2, "cpu") < sw.default_chunk_size(10**6, 8, 2, "gpu")
-    assert sw.default_chunk_size(5, 8, 2, "cpu") == 4  # whole members per device
+    assert ensemble.default_chunk_size(10**6, 8, 2, "cpu") == ensemble.CHUNK_CAPS["cpu"]
+    assert ensemble.default_chunk_size(10**6, 8, 2, "cpu") < ensemble.default_chunk_size(10**6, 8, 2, "gpu")
+    assert ensemble.default_chunk_size(5, 8, 2, "cpu") == 4  # whole members per device
 
 
 def test_step_cost_counts_the_instructions_of_the_loop_body():

@@ -9,7 +9,7 @@ import pytest
 from conftest import closing_pair
 
 import regionreach_jax as rr
-from regionreach_jax import controller, integrate, solvers
+from regionreach_jax import controller, ensemble, integrate, solvers
 from regionreach_jax import sweep as sw
 
 ADAPTIVE = {"options.integrator": "tsit5", "options.rtol": 1e-8}
@@ -174,8 +174,9 @@ def test_ensemble_member_equals_its_single_run():
         base.replace(**{"gains.K": [42.3, 52.7], "gains.Gamma": [24.0, 0.17, 4.1, 1.8]}),
         base.replace(**{"gains.K": [3.0, 3.0], "modifications.estimator_kappa": 20.0}),
     ]
-    params = sw.stack_members([m.params() for m in members])
-    rows = sw.metric_rows(sw.run_members(base.config(), params, block_size=2), None)  # padded to 2 x 2
+    params = ensemble.stack_members([m.params() for m in members])
+    batched = ensemble.run_members(base.config(), params, block_size=2)  # padded to 2 x 2
+    rows = ensemble.metric_rows(batched, None)
     for member, row in zip(members, rows):
         single = rr.simulate(member).metrics
         assert row["status"] == single["status"] == "completed"

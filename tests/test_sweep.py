@@ -8,6 +8,7 @@ import pytest
 from conftest import STIFF
 
 import regionreach_jax as rr
+from regionreach_jax import ensemble
 from regionreach_jax import sweep as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05, "save_every": 10}}
@@ -148,8 +149,8 @@ def test_member_blocks_and_padding_change_no_result(mixed, mixed_rows):
 
     cfg = mixed.base.config()
     params = sw.member_params(mixed, range(5), jnp.float64)
-    whole = sw.run_members(cfg, params, block_size=8)
-    blocked = sw.run_members(cfg, params, block_size=2)
+    whole = ensemble.run_members(cfg, params, block_size=8)
+    blocked = ensemble.run_members(cfg, params, block_size=2)
     assert whole["status_code"].shape == blocked["status_code"].shape == (5,)
     assert whole.keys() == blocked.keys()
     assert list(rr.status_names(whole["status_code"])) == [r["status"] for r in mixed_rows[:5]]
@@ -356,9 +357,9 @@ def test_a_recheck_queue_gives_each_member_its_own_run():
         base.replace(**{"gains.K": [k, k + 1.0], "modifications.estimator_kappa": kappa})
         for k, kappa in ((3.0, 20.0), (42.3, 1.5), (10.0, 300.0), (5.0, 0.0), (20.0, 50.0))
     ]
-    params = sw.stack_members([s.params() for s in scenarios])
-    together = sw.metric_rows(sw.run_members(base.config(), params), None)
-    queued = sw.metric_rows(sw.run_queue(base.config(), params, slots=2), None)
+    params = ensemble.stack_members([s.params() for s in scenarios])
+    together = ensemble.metric_rows(ensemble.run_members(base.config(), params), None)
+    queued = ensemble.metric_rows(ensemble.run_queue(base.config(), params, slots=2), None)
     assert len({row["steps"] for row in together}) > 2  # the members' costs differ
     for a, b in zip(together, queued):
         assert a["status"] == b["status"] == "completed"

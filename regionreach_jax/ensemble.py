@@ -1,0 +1,304 @@
+"""The ensemble engine: members of one scenario stepped together, the sweeps', the tuner's
+screen and ``population.evaluate``'s one batched path.
+
+Members differ only in array values (``Params``), laid out member-minor: every float leaf
+carries the member axis last, so the physics is the single-run code with wider arrays. A
+batch is split over the local devices (``shard_map``) and stepped in member blocks
+(``lax.map``) of a size per backend; padding members start frozen.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import integrate, metrics
+from .controller import Config, Params
+
+
+def stack_members(members: list[Params]) -> Params:
+    """Stack single-run ``Params`` into one member-minor ensemble (``[..., B]`` float leaves)."""
+
+    def stack(*leaves):
+        if jnp.issubdtype(leaves[0].dtype, jnp.integer):
+            if any(not np.array_equal(leaf, leaves[0]) for leaf in leaves[1:]):
+                raise ValueError("members must share the communication graph's edges (only weights may vary)")
+            return leaves[0]
+        # Stack on the host: a jitted stack of thousands of operands takes minutes to compile.
+        return jnp.asarray(np.stack([np.asarray(leaf) for leaf in leaves], axis=-1), dtype=leaves[0].dtype)
+
+    return jax.tree.map(stack, *members)
+
+
+def select_member(params: Params, index: int) -> Params:
+    """The single-run ``Params`` of member ``index`` of a member-minor ensemble."""
+    return jax.tree.map(
+        lambda leaf: leaf if jnp.issubdtype(leaf.dtype, jnp.integer) else leaf[..., index], params
+    )
+
+
+MEMBER_BLOCK = 32
+"""Members one CPU core steps together. Per member, a member-minor step costs least from
+about 16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
+block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays in the
+core's caches. Larger device batches run as a loop over blocks."""
+
+
+MEMBER_BLOCKS = {"cpu": MEMBER_BLOCK}
+"""Member block per backend. A backend not named here (a GPU) steps a device's whole share
+of a chunk as one block: its cost is per kernel launch, and a loop over blocks only
+multiplies the launches. ``REGIONREACH_MEMBER_BLOCK=K`` overrides it (recorded in the
+sweep's device layout, so a folder is never continued with another block)."""
+
+
+def member_block(per_device: int, backend: str | None = None) -> int:
+    """Members stepped together on one device of ``backend`` (default: JAX's), at most
+    ``per_device``."""
+    override = os.environ.get("REGIONREACH_MEMBER_BLOCK", "")
+    if override:
+        if not override.isdigit() or int(override) < 1:
+            raise ValueError(f"REGIONREACH_MEMBER_BLOCK: expected a positive integer, got {override!r}")
+        block = int(override)
+    else:
+        block = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
+    return max(1, min(block, per_device))
+
+
+def _is_member_leaf(leaf) -> bool:
+    """Float leaves of ``Params`` carry the member axis; integer ones (graph edges) are shared."""
+    return not jnp.issubdtype(leaf.dtype, jnp.integer)
+
+
+def _member_spec(leaf, batched_ints: bool):
+    """Partition spec along the trailing member axis (shared structure leaves replicated;
+    every carry leaf, integer ones included, is per member: ``batched_ints``)."""
+    if not batched_ints and not _is_member_leaf(leaf):
+        return jax.sharding.PartitionSpec()
+    return jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
+
+
+@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh"))
+def _ensemble_segment(params: Params, carry: integrate.Carry, *, cfg: Config, blocks, block_size, mesh):
+    """``blocks`` saved blocks of a member-minor ensemble: each device steps its own members
+    (``shard_map``: no collective, so a device whose members have all stopped skips ahead on
+    its own), ``block_size`` members at a time (``lax.map`` over member blocks)."""
+    segment = integrate.make_segment(cfg, blocks, save=False)
+
+    def local(params, carry):
+        size = carry.monitors.status.shape[-1]
+        count = size // block_size
+
+        def split(leaf):  # [..., size] -> [count, ..., block_size]
+            return jnp.moveaxis(leaf.reshape(leaf.shape[:-1] + (count, block_size)), -2, 0)
+
+        def merge(leaf):
+            return jnp.moveaxis(leaf, 0, -2).reshape(leaf.shape[1:-1] + (size,))
+
+        def for_blocks(leaf):  # shared structure (graph edges, a few ints) is repeated per block
+            return split(leaf) if _is_member_leaf(leaf) else jnp.broadcast_to(leaf, (count,) + leaf.shape)
+
+        def run_block(block):
+            return segment(*block)[0]
+
+        blocks_in = (jax.tree.map(for_blocks, params), jax.tree.map(split, carry))
+        return jax.tree.map(merge, jax.lax.map(run_block, blocks_in))
+
+    specs = (
+        jax.tree.map(lambda leaf: _member_spec(leaf, False), params),
+        jax.tree.map(lambda leaf: _member_spec(leaf, True), carry),
+    )
+    return jax.shard_map(local, mesh=mesh, in_specs=specs, out_specs=specs[1], check_vma=False)(params, carry)
+
+
+def _pad_members(params: Params, total: int) -> Params:
+    """Repeat the last member up to ``total`` members (padding is sliced off the results)."""
+
+    def pad(leaf):
+        if not _is_member_leaf(leaf) or leaf.shape[-1] == total:
+            return leaf
+        extra = jnp.repeat(leaf[..., -1:], total - leaf.shape[-1], axis=-1)
+        return jnp.concatenate([leaf, extra], axis=-1)
+
+    return jax.tree.map(pad, params)
+
+
+def run_members(
+    cfg: Config,
+    params: Params,
+    *,
+    segments: int = 10,
+    block_size: int | None = None,
+    stiffness: bool = False,
+    active: int | None = None,
+) -> dict:
+    """Run a member-minor ensemble to the end (or until every member stopped).
+
+    The physics is written for trailing ensemble axes, so this is the single-run code with
+    wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Members are split
+    evenly over the local devices and stepped ``block_size`` at a time (default
+    :func:`member_block`: 32 on a CPU, a device's whole share elsewhere; padded with copies of
+    the last member where the count does not divide). Stopped members are frozen; a block
+    whose members have all stopped skips its remaining steps, and the host stops stepping
+    once every member has stopped.
+
+    Adaptive integrators run through the same code: every member keeps its own time and step
+    size and finishes on its own (a member block's wall time is its slowest member's).
+
+    ``active``: only the first ``active`` members matter (the caller padded the rest); padding
+    members, the caller's and the device split's, start frozen, so a block of padding costs
+    nothing.
+
+    Returns:
+      metrics with a trailing member axis (one entry per member given); with ``stiffness``
+      also ``stiffness_hint``, ``dt`` times the Jacobian's estimated spectral radius at each
+      member's last good state (:func:`integrate.stiffness_hint`).
+    """
+    batch = jax.tree.leaves(params)[-1].shape[-1]
+    mesh, size, block = _member_layout(batch, block_size)
+    params = _on_mesh(_pad_members(params, size), mesh)
+    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active), mesh)
+    total = integrate.num_blocks(cfg)
+    blocks = -(-total // min(segments, total))
+    for _ in range(-(-total // blocks)):
+        carry = _ensemble_segment(params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
+        # Reading the flags blocks: no pile-up of dispatched segments.
+        if bool(jnp.all(integrate.finished(cfg, carry))):
+            break
+    summary = metrics.summarize_jit(params, carry, cfg=cfg)
+    if stiffness:
+        summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
+    return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
+
+
+def _member_layout(batch: int, block_size: int | None = None):
+    """``(mesh, size, block)`` for ``batch`` members: the local devices (one member each if
+    fewer), ``size`` members in all (padded to whole blocks on every device), ``block`` per
+    member block."""
+    devices = jax.local_devices()[:batch]  # fewer members than devices: one each
+    per_device = -(-batch // len(devices))
+    block = min(block_size, per_device) if block_size else member_block(per_device)
+    per_device = -(-per_device // block) * block
+    return jax.sharding.Mesh(np.array(devices), ("members",)), per_device * len(devices), block
+
+
+def _on_mesh(params: Params, mesh) -> Params:
+    return jax.tree.map(
+        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
+    )
+
+
+def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
+    """The starting carry of ``params``' members, ``frozen`` ones (padding) stopped, laid out
+    as :func:`_ensemble_segment` returns it: the first segment then runs the same compiled
+    program as the others (measured: a carry as ``start`` lays it out compiled every sweep's
+    segment twice)."""
+    carry = integrate.freeze(integrate.start(params, cfg=cfg), frozen)
+    return jax.tree.map(
+        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, True))), carry
+    )
+
+
+@jax.jit
+def _take_members(params: Params, members) -> Params:
+    """``params`` of the members ``members`` (indices along the member axis)."""
+    return jax.tree.map(lambda leaf: leaf[..., members] if _is_member_leaf(leaf) else leaf, params)
+
+
+@jax.jit
+def _refilled(fresh: integrate.Carry, carry: integrate.Carry, slots) -> integrate.Carry:
+    """``carry`` with the member slots ``slots`` (a mask) restarted from ``fresh``."""
+    return jax.tree.map(lambda a, b: jnp.where(slots, a, b), fresh, carry)
+
+
+def run_queue(
+    cfg: Config, params: Params, *, slots: int, segments: int = 10, active: int | None = None
+) -> dict:
+    """:func:`run_members` for members whose costs differ widely (the adaptive recheck):
+    ``slots`` member slots step at a time, and a slot whose member has finished takes the next
+    waiting member at the next segment's end, so a member block costs about its members'
+    mean, not its slowest member (a block of 32 costs what its slowest member does).
+
+    Each member takes the steps of its own run whatever its slot and its block-mates, so the
+    metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
+    """
+    batch = jax.tree.leaves(params)[-1].shape[-1]
+    active = batch if active is None else active
+    mesh, size, block = _member_layout(min(slots, active), None)
+    waiting = list(range(active))
+    member_of = np.array([waiting.pop(0) if waiting else -1 for _ in range(size)])
+    slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+    carry = _started(cfg, slot_params, member_of < 0, mesh)
+    total = integrate.num_blocks(cfg)
+    blocks = -(-total // min(segments, total))
+    results: dict[int, dict] = {}
+    while len(results) < active:
+        carry = _ensemble_segment(slot_params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
+        done = np.asarray(integrate.finished(cfg, carry)) & (member_of >= 0)
+        if not done.any():
+            continue
+        summary = jax.tree.map(np.asarray, metrics.summarize_jit(slot_params, carry, cfg=cfg))
+        for slot in np.flatnonzero(done):
+            results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
+            member_of[slot] = waiting.pop(0) if waiting else -1
+        refill = done & (member_of >= 0)
+        if refill.any():
+            slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+            fresh = _started(cfg, slot_params, member_of < 0, mesh)
+            restarted = _refilled(fresh, carry, jnp.asarray(refill))
+            # Keep the carry's layout: another sharding would compile the segment again.
+            carry = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), restarted, carry)
+    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
+
+
+def metric_rows(batched: dict, dt: float) -> list[dict]:
+    """One JSON-ready metrics dict per member (the member axis is the last)."""
+    batch = batched["status_code"].shape[-1]
+    return [metrics.to_python({k: v[..., i] for k, v in batched.items()}, dt=dt) for i in range(batch)]
+
+
+CHUNK_CAPS = {"cpu": 1024}
+"""Most members per chunk per backend (others: 16,384): a chunk is the unit saved to disk and
+resumed, and on a CPU 1,024 members already take seconds to minutes per chunk."""
+
+
+def _memory_budget(backend: str) -> int:
+    """Bytes a chunk may use: the device's memory on an accelerator, free host RAM on a CPU."""
+    if backend != "cpu":
+        stats = jax.local_devices()[0].memory_stats() or {}
+        if "bytes_limit" in stats:
+            return int(stats["bytes_limit"])
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return 4 << 30
+
+
+def default_chunk_size(
+    num_members: int, num_robots: int, num_devices: int, backend: str | None = None
+) -> int:
+    """Members per chunk from a memory budget (:func:`_memory_budget`): no trajectories are
+    kept, so a member costs its carry and the vmapped intermediates (all-pairs arrays of
+    ``N^2``); capped per backend (:data:`CHUNK_CAPS`)."""
+    backend = backend or jax.default_backend()
+    per_member = 64 * 8 * (num_robots**2 + 64 * num_robots)  # generous bytes estimate
+    cap = CHUNK_CAPS.get(backend, 16_384)
+    size = int(min(cap, max(num_devices, 0.25 * _memory_budget(backend) / per_member), num_members))
+    return max(num_devices, size - size % num_devices)
+
+
+__all__ = [
+    "MEMBER_BLOCK",
+    "MEMBER_BLOCKS",
+    "CHUNK_CAPS",
+    "member_block",
+    "run_members",
+    "run_queue",
+    "stack_members",
+    "select_member",
+    "metric_rows",
+    "default_chunk_size",
+]
