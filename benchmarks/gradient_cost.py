@@ -1,6 +1,6 @@
 """Gradient cost: forward vs reverse-mode gradient time and peak memory of the tuning loss.
 
-The loss is the tuner's (``regionreach_jax.tune.make_loss``) on the ``paper-stabilized``
+The loss is the tuner's (``regionreach_jax.tuning.make_loss``) on the ``paper-stabilized``
 preset, differentiated with respect to its gains (K, Γ, γ, α0, β0, l_1, κ). Each case runs
 in its own process, so its peak resident memory is its own:
 
@@ -56,7 +56,8 @@ def run_batched(steps: int, members: int, chunk: int, repeats: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from regionreach_jax import population, tune
+    from regionreach_jax import population
+    from regionreach_jax import tuning as tune
 
     spec = tune.parse_tune(
         {
@@ -103,7 +104,7 @@ def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
-    from regionreach_jax import tune
+    from regionreach_jax import tuning as tune
 
     spec = tune.parse_tune(
         {

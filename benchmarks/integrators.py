@@ -33,7 +33,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import regionreach_jax as rr  # noqa: E402
-from regionreach_jax import sweep  # noqa: E402
+from regionreach_jax import sweeps as sweep  # noqa: E402
 from regionreach_jax.controller import STATE_FIELDS  # noqa: E402
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]

@@ -40,7 +40,10 @@ PROBE = r"""
 import dataclasses, json, sys, time
 import jax
 jax.config.update("jax_enable_x64", True)
-from regionreach_jax import sweep
+try:  # a checkout from before the split (the baseline) named the module sweep
+    from regionreach_jax import sweeps as sweep
+except ImportError:
+    from regionreach_jax import sweep
 case, members, recheck = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
 if case == "literal":
     data = {"base": "paper", "mode": "grid", "seed": 0, "overrides": {"t_final": 5.0},

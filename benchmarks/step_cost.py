@@ -83,10 +83,11 @@ import jax
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp
 import regionreach_jax as rr
-from regionreach_jax import integrate, sweep
-try:  # the ensemble engine; a checkout from before the split (the baseline) kept it in sweep.py
-    from regionreach_jax import ensemble
+from regionreach_jax import integrate
+try:  # a checkout from before the split (the baseline) kept the engine in its module sweep
+    from regionreach_jax import ensemble, sweeps as sweep
 except ImportError:
+    from regionreach_jax import sweep
     ensemble = sweep
 sys.path.insert(0, sys.argv[2])
 from step_cost import loop_body_counts

@@ -32,7 +32,8 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import regionreach_jax as rr  # noqa: E402
-from regionreach_jax import ensemble, integrate, sweep  # noqa: E402
+from regionreach_jax import ensemble, integrate  # noqa: E402
+from regionreach_jax import sweeps as sweep  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from numpy_reference import NumpyClosedLoop  # noqa: E402

@@ -43,8 +43,8 @@ import numpy as np  # noqa: E402
 
 import regionreach_jax as rr  # noqa: E402
 from regionreach_jax import population as pop  # noqa: E402
-from regionreach_jax import sweep as sweep_lib  # noqa: E402
-from regionreach_jax import tune as tune_lib  # noqa: E402
+from regionreach_jax import sweeps as sweep_lib  # noqa: E402
+from regionreach_jax import tuning as tune_lib  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from timing import write_json  # noqa: E402

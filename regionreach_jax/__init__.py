@@ -1,20 +1,41 @@
 """regionreach_jax: distributed region-reaching control with collision avoidance, in JAX.
 
-Public API::
+Public API (the CLI calls the same functions)::
 
     import regionreach_jax as rr
-    result = rr.simulate(rr.preset("paper"))
+    result = rr.simulate(rr.preset("paper"))               # regionreach simulate
     result.metrics, result.trajectory, result.event
+    rows = rr.sweep(rr.load_sweep("sweeps/paper_K_l.toml"), "out/K_l")   # regionreach sweep
+    tuned = rr.tune(rr.load_tune("sweeps/tune_paper.toml"), "out/tune")  # regionreach tune
+    rr.animate("out/paper")                                 # regionreach animate
+
+The modules hold one job each: ``scenario`` (scenario files, presets), ``simulation``
+(one run), ``sweeps`` (sweep files, members, rows), ``ensemble`` (the batched engine),
+``chunks`` and ``executors`` (a sweep's folder and where its chunks run), ``tuning`` (tune
+files, the loss), ``population`` (the tuner), ``integrate`` and ``solvers`` (the
+time-stepping core), ``controller``, ``robots``, ``graph``, ``regions``, ``collision``,
+``neighbors`` (the model).
 """
 
 from .controller import Config, InitialConditions, Params, State, closed_loop, initial_state
 from .graph import Graph, lambda_min, make_graph
 from .integrate import STATUS_NAMES, Carry, Monitors, init_carry, rk4, rollout
 from .metrics import status_names, summarize
+from .population import TuneResult, tune
 from .scenario import Scenario, load_scenario, preset, resolve
 from .simulation import Result, fig1_claims, simulate, theorem_condition
-from .sweep import load_sweep, parse_sweep
-from .tune import TuneResult, load_tune, parse_tune
+from .sweeps import load_sweep, parse_sweep, sweep
+from .tuning import load_tune, parse_tune
+
+
+def __getattr__(name):
+    # animate needs matplotlib's animation writers: imported on first use, not with the package.
+    if name == "animate":
+        from .animation import animate
+
+        return animate
+    raise AttributeError(f"module 'regionreach_jax' has no attribute {name!r}")
+
 
 __all__ = [
     "STATUS_NAMES",
@@ -28,6 +49,7 @@ __all__ = [
     "Scenario",
     "TuneResult",
     "State",
+    "animate",
     "closed_loop",
     "fig1_claims",
     "init_carry",
@@ -46,5 +68,7 @@ __all__ = [
     "simulate",
     "status_names",
     "summarize",
+    "sweep",
     "theorem_condition",
+    "tune",
 ]

@@ -28,7 +28,7 @@ import numpy as np
 from .ensemble import default_chunk_size, member_block
 
 if TYPE_CHECKING:  # annotations only: the sweep file sits above its storage
-    from .sweep import SweepSpec
+    from .sweeps import SweepSpec
 
 
 STATE_FILE = "sweep_state.json"

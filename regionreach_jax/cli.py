@@ -119,7 +119,7 @@ def _process(args):
     """``--process INDEX COUNT`` or ``--process slurm`` -> ``(index, count)`` (or None)."""
     if not args.process:
         return None
-    from .sweep import slurm_process
+    from .sweeps import slurm_process
 
     if args.process == ["slurm"]:
         return slurm_process()
@@ -142,7 +142,7 @@ def cmd_sweep(args) -> int:
     else:
         _use_all_cores(args)  # with --dask the workers compute, each with its own devices
     dtype = _setup_jax(args)
-    from . import sweep as sweep_lib
+    from . import sweeps as sweep_lib
 
     spec = sweep_lib.load_sweep(args.file)
     if args.recheck and spec.recheck is None:
@@ -174,7 +174,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_sweep_collect(args) -> int:
-    from . import sweep as sweep_lib
+    from . import sweeps as sweep_lib
 
     rows = sweep_lib.collect(None, args.dir)
     print("\n".join(sweep_lib.summary_lines(rows, metric=args.metric)))
@@ -202,26 +202,17 @@ def cmd_plot_sweep(args) -> int:
 def cmd_tune(args) -> int:
     _use_all_cores(args)
     dtype = _setup_jax(args)
-    from . import tune as tune_lib
+    from . import population
+    from . import tuning as tune_lib
 
     spec = tune_lib.load_tune(args.file)
-    if args.screen is not None or spec.population is not None:
-        from . import population
-
-        options = {"steps": args.steps, "dtype": dtype, "progress": not args.quiet}
-        result = population.run(spec, args.out, screen=args.screen, **options)
-        print("\n".join(population.summary_lines(result)))
-        print(
-            f"wrote {args.out}/: history.csv, population.csv, tuned.toml, final_metrics.json, "
-            "tune_summary.json, loss_curve.png, before_after.png, checkpoint.npz"
-            + (", screen/" if (pathlib.Path(args.out) / "screen").exists() else "")
-        )
-        return 0
-    result = tune_lib.tune(spec, args.out, steps=args.steps, dtype=dtype, progress=not args.quiet)
-    print("\n".join(tune_lib.summary_lines(result)))
+    options = {"steps": args.steps, "dtype": dtype, "progress": not args.quiet}
+    result = population.tune(spec, args.out, screen=args.screen, **options)
+    print("\n".join(population.summary_lines(result)))
     print(
-        f"wrote {args.out}/: history.csv, tuned.toml, final_metrics.json, tune_summary.json, "
-        "loss_curve.png, before_after.png, checkpoint.npz"
+        f"wrote {args.out}/: history.csv, population.csv, tuned.toml, final_metrics.json, "
+        "tune_summary.json, loss_curve.png, before_after.png, checkpoint.npz"
+        + (", screen/" if (pathlib.Path(args.out) / "screen").exists() else "")
     )
     return 0
 

@@ -11,7 +11,7 @@ through ``s = d^2``, so the force is ``2 V'(s) (x_i - x_j)``: no square root, fi
 gradients even where two robots coincide.
 
 This module holds the all-pairs lift (``O(N^2)``, right for small swarms). Positions are
-``[N, 2, *B]``; trailing ``*B`` axes are ensemble members (see ``sweep.py``).
+``[N, 2, *B]``; trailing ``*B`` axes are ensemble members (see ``ensemble.py``).
 """
 
 from __future__ import annotations

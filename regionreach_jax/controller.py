@@ -278,7 +278,7 @@ def closed_loop(cfg: Config):
 
     Every array is robot-major (``[N, 2, *B]``, ``[N, *B]``) and every parameter may carry
     trailing ensemble axes ``*B``: the same function steps one run or a whole batch of
-    members laid out member-minor (vectorised along the members; see ``sweep.py``).
+    members laid out member-minor (vectorised along the members; see ``ensemble.py``).
 
     Returns:
       ``vector_field(t, state, params, neighbors=None) -> (rate, aux)`` where ``rate`` is a

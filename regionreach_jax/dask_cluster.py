@@ -1,13 +1,13 @@
 """Dask as a sweep's distributed engine (``regionreach sweep FILE --out DIR --dask ...``).
 
 Members are independent, so a sweep needs a task scheduler, not collectives: each chunk is
-one task (:func:`regionreach_jax.sweep.chunk_task`), the scheduler hands chunks to whichever
+one task (:func:`regionreach_jax.sweeps.chunk_task`), the scheduler hands chunks to whichever
 worker is free (no stragglers), reruns a chunk whose worker died, and a chunk that keeps
 killing its workers fails alone. ``jax.distributed`` is the wrong tool here: when one of
 its processes dies, by design the others abort.
 
 Needs the ``dask`` extra (``pip install -e '.[dask]'``); nothing else in the package
-imports dask. ``docs/DASK.md`` shows a Slurm cluster through dask-jobqueue.
+imports dask. ``docs/sweeps.md`` ("Dask on a cluster") shows a Slurm cluster through dask-jobqueue.
 """
 
 from __future__ import annotations

@@ -1,5 +1,10 @@
 """Time stepping: the one guarded *attempt* that every rollout is built from.
 
+Why this module is long (about 950 lines): every loop over the attempt (saved blocks,
+ensemble segments, the tuner's checkpointed scan, the escape watch, the stiffness hint) lives
+beside the attempt itself, so a run, an ensemble and a gradient step the same code and there
+is never a second copy of the time stepping.
+
 Solvers (``options.integrator``; the registry :data:`~regionreach_jax.solvers.SOLVERS`):
 
 * ``rk4``: classic fourth-order Runge-Kutta with the fixed step ``dt`` (the default, and the

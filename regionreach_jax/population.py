@@ -1,13 +1,22 @@
-"""Batched multi-start tuning: a population of gain settings descends together.
+"""The tuner: a population of gain settings descends together; one start is a population of
+one. :func:`tune` is ``regionreach tune``.
 
 Every member's loss and gradient come from one member-minor ensemble rollout, the sweeps'
 layout: members split over the local devices (``shard_map``), stepped ``block_size`` at a
-time (``lax.map`` over blocks), through :func:`tune.make_loss`, i.e. the same
+time (``lax.map`` over blocks), through :func:`tuning.make_loss`, i.e. the same
 ``integrate.solve`` core that ``simulate`` runs. The gradient of the sum of the members'
 losses is every member's own gradient (members do not interact). Each member has its own
 optax state (``vmap`` over the member axis), non-finite guard and step halving; a member that
 meets all claims with margin (loss 0) is frozen, and a block whose members are all frozen
 skips its rollout.
+
+With ``robust.perturbations`` every member runs once per seeded initial-condition
+perturbation (a lane each, ``member * seeds + seed``) and its loss and gradient are the means
+over its lanes.
+
+Why one module of about 780 lines: the tuner's loop, its engine, its starts (draws, a sweep's
+best rows, a screen), its checkpoints and its outputs share the population layout; split,
+each part would import the others' private helpers.
 
 Unconstrained values ``U`` are a dict by tuned key whose arrays carry the member axis last
 (``gains.K``: ``[2, P]``), like every float leaf of a member-minor ``Params``.
@@ -30,17 +39,20 @@ import numpy as np
 
 from . import ensemble, metrics
 from . import members as members_lib
-from . import sweep as sweep_lib
+from . import sweeps as sweep_lib
 from .controller import Config, Params
 from .simulation import fig1_claims
-from .tune import (
+from .tuning import (
     Parameter,
     Population,
     TuneSpec,
+    _ic,
     _with_values,
     _write_history,
+    holdout_seeds,
     make_loss,
     make_optimizer,
+    training_seeds,
     tuned_scenario,
 )
 
@@ -257,26 +269,40 @@ def _population_loss(
 class Engine:
     """Losses (and gradients) of a population of ``size`` members in one compiled program.
 
-    ``engine(u, frozen, gradient=True) -> (values [P], terms {[P]}, grads like u)``; the
-    population is padded to fill the devices and member blocks (padding starts frozen)."""
+    ``engine(u, frozen, gradient=True) -> (values [P], terms {[P]}, grads like u)``. With
+    ``seeds`` each member runs once per seeded perturbation of the initial conditions (its
+    lanes) and gets the means over them. The lanes are padded to fill the devices and member
+    blocks (padding starts frozen)."""
 
-    def __init__(self, spec: TuneSpec, size: int, dtype, *, t_final: float | None = None):
+    def __init__(self, spec: TuneSpec, size: int, dtype, *, t_final: float | None = None, seeds=()):
         scenario = spec.base if t_final is None else spec.base.replace(t_final=t_final)
         self.cfg = scenario.config()
-        devices = jax.local_devices()[:size]
-        per_device = -(-size // len(devices))
+        self.seeds = list(seeds)
+        self.per_member = max(1, len(self.seeds))
+        lanes = size * self.per_member
+        devices = jax.local_devices()[:lanes]
+        per_device = -(-lanes // len(devices))
         block = spec.population.block_size if spec.population else 8
         self.block_size = min(block, per_device)
         per_device = -(-per_device // self.block_size) * self.block_size
-        self.size, self.padded = size, per_device * len(devices)
+        self.size, self.lanes, self.padded = size, lanes, per_device * len(devices)
         self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))
-        self.base = broadcast_members(scenario.params(dtype), self.padded)
+        params = scenario.params(dtype)
+        if self.seeds:
+            lanes_params = [_perturbed(params, scenario, spec, s, dtype) for s in self.seeds] * size
+            self.base = ensemble._pad_members(ensemble.stack_members(lanes_params), self.padded)
+        else:
+            self.base = broadcast_members(params, self.padded)
         self.spec = spec
         self.dtype = dtype
 
     def __call__(self, u: dict, frozen=None, *, gradient: bool = True):
         frozen = np.zeros(self.size, bool) if frozen is None else np.asarray(frozen, bool)
-        padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.size, bool)])
+        repeat = self.per_member
+        if repeat > 1:  # every member's values on each of its lanes
+            u = {key: jnp.repeat(jnp.asarray(v), repeat, axis=-1) for key, v in u.items()}
+            frozen = np.repeat(frozen, repeat)
+        padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.lanes, bool)])
         values, terms, grads = _population_loss(
             ensemble._pad_members(u, self.padded),  # copies of the last member
             self.base,
@@ -289,8 +315,19 @@ class Engine:
             mesh=self.mesh,
             gradient=gradient,
         )
-        keep = lambda leaf: np.asarray(leaf)[..., : self.size]  # noqa: E731
-        return keep(values), jax.tree.map(keep, terms), jax.tree.map(keep, grads)
+
+        def per_member(leaf):  # the mean over a member's lanes (exact for one lane)
+            leaf = np.asarray(leaf)[..., : self.lanes]
+            return leaf.reshape(leaf.shape[:-1] + (self.size, repeat)).mean(axis=-1)
+
+        return per_member(values), jax.tree.map(per_member, terms), jax.tree.map(per_member, grads)
+
+
+def _perturbed(params: Params, scenario, spec: TuneSpec, seed: int, dtype) -> Params:
+    """``params`` started from the seeded perturbation ``seed`` of the initial conditions."""
+    x0, v0 = sweep_lib.perturbed_initial_conditions(scenario, _ic(spec), seed)
+    init = dataclasses.replace(params.init, x0=jnp.asarray(x0, dtype), v0=jnp.asarray(v0, dtype))
+    return dataclasses.replace(params, init=init)
 
 
 # ----------------------------------------------------------------------------- claims of members
@@ -333,8 +370,11 @@ def fingerprint(spec: TuneSpec, starts: dict) -> str:
 
 
 @dataclasses.dataclass
-class PopulationResult:
-    """What :func:`tune_population` returns."""
+class TuneResult:
+    """What :func:`tune` returns: the history (a row per member and step), the start and
+    final values by key (member axis last), the final losses, the best member; after the
+    finish its claims, the tuned scenario and the summary; with held-out seeds, every
+    member's mean loss on them at the start and at the end (``holdout``)."""
 
     history: list[dict]
     start: dict  # values by key, member axis last
@@ -344,6 +384,7 @@ class PopulationResult:
     claims: list[dict] | None = None
     tuned_scenario: object = None
     summary: dict | None = None
+    holdout: dict | None = None
 
 
 def _row(step, member, value, terms, values, grad_norm, lr_scale, rejected, frozen) -> dict:
@@ -382,15 +423,16 @@ def tune_population(
     max_steps: int | None = None,
     finish: bool = True,
     budget_s: float | None = None,
-) -> PopulationResult:
+) -> TuneResult:
     """Descend every member of a population at once (see the module docstring).
 
     ``starts``: starting values (member axis last); default from ``spec.population``
-    (``size`` draws, or ``init_from``). With ``out_dir`` the state is saved after every
-    step (``checkpoint.npz`` with the fingerprint of the tune file, the base scenario and the
-    starts; ``history.csv``) and a rerun resumes to the identical history; a checkpoint of
-    another tune is refused. ``max_steps`` stops after that many new steps (to test
-    resumption); ``budget_s`` stops once that much wall time has passed (benchmarks).
+    (``size`` draws, or ``init_from``), or without one the file's own start. With ``out_dir``
+    the state is saved after every step (``checkpoint.npz`` with the fingerprint of the tune
+    file, the base scenario and the starts; ``history.csv``) and a rerun resumes to the
+    identical history; a checkpoint of another tune is refused. ``max_steps`` stops after
+    that many new steps (to test resumption); ``budget_s`` stops once that much wall time
+    has passed (benchmarks).
     At the end (``finish``): ``population.csv``, ``tuned.toml`` (the best member),
     ``tune_summary.json``, ``final_metrics.json``, ``loss_curve.png``, ``before_after.png``.
     """
@@ -401,18 +443,12 @@ def tune_population(
     steps = steps or spec.steps
     population = spec.population
     if starts is None:
-        if population is None:
-            raise ValueError("population: the tune file has no [population] table")
-        if population.screen:
-            raise ValueError("population.screen: run screen_then_refine (regionreach tune does)")
-        starts = (
-            from_results(spec, population.init_from, population.top, population.rank_by)
-            if population.init_from
-            else draw(spec, population.size, population.seed)
-        )
+        if population is not None and population.screen:
+            raise ValueError("population.screen: run screen_then_refine (tune does)")
+        starts = single_start(spec) if population is None else _population_starts(spec, population)
     size = next(iter(starts.values())).shape[-1]
     u = to_unconstrained(spec, starts, dtype)
-    engine = Engine(spec, size, dtype)
+    engine = Engine(spec, size, dtype, seeds=training_seeds(spec))
     optimizer = make_optimizer(spec)
     init = jax.vmap(optimizer.init, in_axes=-1, out_axes=-1)
     update = jax.jit(jax.vmap(optimizer.update, in_axes=-1, out_axes=-1))
@@ -437,11 +473,7 @@ def tune_population(
 
         bar = tqdm(total=steps, initial=step, desc=f"tune {size} members", unit="step")
     values, terms, grads = engine(u, frozen)
-    if not np.all(_finite_members(values, grads) | frozen):
-        bad = np.flatnonzero(~_finite_members(values, grads))
-        raise FloatingPointError(
-            f"members {bad.tolist()}: the starting point gives a non-finite loss or gradient"
-        )
+    check_start(values, grads, frozen)
     if not history:
         history += _rows(0, values, terms, to_values(spec, u), grads, lr_scale, np.zeros(size), frozen)
     new_steps = 0
@@ -453,16 +485,10 @@ def tune_population(
             break
         if max_steps is not None and new_steps >= max_steps:
             break
-        updates, new_state = update(grads, opt_state, u)
-        trial = _choose(~frozen, _moved(u, updates, jnp.asarray(lr_scale, dtype)), u)
-        t_values, t_terms, t_grads = engine(trial, frozen)
-        ok = _finite_members(t_values, t_grads) | frozen
-        # A member whose new point is non-finite goes back and halves its step; the others move.
-        u, opt_state = _choose(ok, trial, u), _choose(ok, new_state, opt_state)
-        values = np.where(ok, t_values, values)
-        terms = {k: np.where(ok, t_terms[k], terms[k]) for k in terms}
-        grads = {k: np.where(ok, np.asarray(t_grads[k]), np.asarray(grads[k])) for k in grads}
-        lr_scale = np.where(ok, lr_scale, 0.5 * lr_scale)
+        point = (u, opt_state, values, terms, grads)
+        (u, opt_state, values, terms, grads), lr_scale, ok = guarded_step(
+            engine, update, point, lr_scale, frozen
+        )
         step += 1
         new_steps += 1
         history += _rows(step, values, terms, to_values(spec, u), grads, lr_scale, ~ok, frozen)
@@ -478,12 +504,61 @@ def tune_population(
         _write_history(history, out / "history.csv")
     final = to_values(spec, u)
     best = int(np.argmin(values))
-    result = PopulationResult(history, starts, final, values, best)
+    result = TuneResult(history, starts, final, values, best)
+    if spec.holdout:  # the same members on initial conditions they were not tuned on
+        held = Engine(spec, size, dtype, seeds=holdout_seeds(spec))
+        before = held(to_unconstrained(spec, starts, dtype), gradient=False)[0]
+        result.holdout = {
+            "seeds": holdout_seeds(spec),
+            "loss_start": before.tolist(),
+            "loss_tuned": held(u, gradient=False)[0].tolist(),
+        }
     if max_steps is not None and step < steps and new_steps >= max_steps:
         return result  # interrupted on purpose: the checkpoint holds the state
     if finish:
         _finish(spec, result, out, dtype)
     return result
+
+
+def single_start(spec: TuneSpec) -> dict:
+    """The tune file's own start as a population of one (member axis last)."""
+    return {key: np.asarray(value, float)[..., None] for key, value in spec.start_values().items()}
+
+
+def _population_starts(spec: TuneSpec, population: Population) -> dict:
+    if population.init_from:
+        return from_results(spec, population.init_from, population.top, population.rank_by)
+    return draw(spec, population.size, population.seed)
+
+
+def check_start(values, grads, frozen) -> None:
+    """Every member not frozen must start from a finite loss and gradient."""
+    bad = np.flatnonzero(~(_finite_members(values, grads) | frozen))
+    if bad.size:
+        raise FloatingPointError(
+            f"members {bad.tolist()}: the starting point gives a non-finite loss or gradient"
+        )
+
+
+def guarded_step(engine, update, point, lr_scale, frozen):
+    """One optimiser step of every member not frozen, guarded: a member whose new point gives
+    a non-finite loss or gradient goes back and halves its step size for its next step; the
+    others move.
+
+    ``point = (u, opt_state, values, terms, grads)`` (member axis last); ``engine(u, frozen)
+    -> (values, terms, grads)``; ``update``: the optimiser's update, vmapped over members.
+    Returns ``(point, lr_scale, accepted)``."""
+    u, opt_state, values, terms, grads = point
+    dtype = np.asarray(values).dtype
+    updates, new_state = update(grads, opt_state, u)
+    trial = _choose(~frozen, _moved(u, updates, jnp.asarray(lr_scale, dtype)), u)
+    t_values, t_terms, t_grads = engine(trial, frozen)
+    ok = _finite_members(t_values, t_grads) | frozen
+    u, opt_state = _choose(ok, trial, u), _choose(ok, new_state, opt_state)
+    values = np.where(ok, t_values, values)
+    terms = {k: np.where(ok, t_terms[k], terms[k]) for k in terms}
+    grads = {k: np.where(ok, np.asarray(t_grads[k]), np.asarray(grads[k])) for k in grads}
+    return (u, opt_state, values, terms, grads), np.where(ok, lr_scale, 0.5 * lr_scale), ok
 
 
 def _moved(u, updates, scale):
@@ -504,7 +579,7 @@ def _rows(step, values, terms, member_vals, grads, lr_scale, rejected, frozen) -
     ]
 
 
-def _finish(spec: TuneSpec, result: PopulationResult, out, dtype):
+def _finish(spec: TuneSpec, result: TuneResult, out, dtype):
     """Claims of every member at the horizon; the best member (meeting all claims if any,
     lowest loss first) rerun by ``simulate``; the output files."""
     from .simulation import simulate
@@ -529,6 +604,12 @@ def _finish(spec: TuneSpec, result: PopulationResult, out, dtype):
         "claims": {c.text: bool(c.held) for c in fig1_claims(scenario, after.metrics)},
         "steps": max(row["step"] for row in result.history),
     }
+    if result.holdout:
+        result.summary["holdout"] = {
+            "seeds": result.holdout["seeds"],
+            "loss_start": result.holdout["loss_start"][result.best],
+            "loss_tuned": result.holdout["loss_tuned"][result.best],
+        }
     if out is None:
         return
     from . import plotting
@@ -543,7 +624,7 @@ def _finish(spec: TuneSpec, result: PopulationResult, out, dtype):
     plotting.before_after(rerun(spec.base, dtype=dtype), after, out / "before_after.png")
 
 
-def _write_population(path, spec: TuneSpec, result: PopulationResult):
+def _write_population(path, spec: TuneSpec, result: TuneResult):
     rows = []
     for m, c in enumerate(result.claims):
         row = {"member": m, "loss": float(result.losses[m]), "met_all_claims": c["met"]}
@@ -623,7 +704,7 @@ def screen(
 
 def screen_then_refine(
     spec: TuneSpec, out_dir=None, *, members: int, dtype=None, progress=False, **kwargs
-) -> PopulationResult:
+) -> TuneResult:
     """``regionreach tune FILE --screen N``: a random sweep of ``members`` over the
     parameters' ranges (resumable, in ``OUT/screen``), then the gradient refinement of its
     ``population.top`` best members (ranked by ``population.rank_by``)."""
@@ -647,7 +728,7 @@ def screen_then_refine(
     )
 
 
-def summary_lines(result: PopulationResult) -> list[str]:
+def summary_lines(result: TuneResult) -> list[str]:
     s = result.summary
     lines = [
         f"{s['members']} members, {s['steps']} steps: {s['members_meeting_all_claims']} meet all four "
@@ -656,6 +737,11 @@ def summary_lines(result: PopulationResult) -> list[str]:
     ]
     for key in s["tuned"]:
         lines.append(f"  {key}: {s['start'][key]} -> {s['tuned'][key]}")
+    if "holdout" in s:
+        held = s["holdout"]
+        lines.append(
+            f"held-out seeds {held['seeds']}: loss {held['loss_start']:.4g} -> {held['loss_tuned']:.4g}"
+        )
     m = s["metrics"]
     lines.append(
         f"tuned rerun: {m['status']}; min distance {m['min_distance']:.3g}, inside "
@@ -670,11 +756,25 @@ def summary_lines(result: PopulationResult) -> list[str]:
     return lines
 
 
-def run(spec: TuneSpec, out_dir=None, *, screen: int | None = None, **kwargs) -> PopulationResult:
-    """What ``regionreach tune FILE --out DIR [--screen N]`` does with a population: screen
-    then refine (``--screen N`` or ``population.screen``), or refine the file's
-    ``[population]`` (draws or ``init_from``)."""
+def tune(spec: TuneSpec, out_dir=None, *, screen: int | None = None, **kwargs) -> TuneResult:
+    """``regionreach tune FILE --out DIR [--screen N]``: the one tuner.
+
+    Screen then refine (``--screen N`` or ``population.screen``); or refine the file's
+    ``[population]`` (draws or ``init_from``); or, without one, the file's own start as a
+    population of one. ``kwargs`` go to :func:`tune_population` (``steps``, ``dtype``,
+    ``progress``, ``max_steps``, ``finish``, ``budget_s``, ``starts``)."""
     screen = screen if screen is not None else (spec.population.screen if spec.population else 0) or None
     if screen is not None:
         return screen_then_refine(spec, out_dir, members=screen, **kwargs)
     return tune_population(spec, out_dir, **kwargs)
+
+
+__all__ = [
+    "tune",
+    "tune_population",
+    "screen_then_refine",
+    "TuneResult",
+    "Engine",
+    "evaluate",
+    "guarded_step",
+]

@@ -6,6 +6,9 @@ each modification alone, the ``paper-stabilized`` set and the set minus each of 
 checks the working set at dt and dt/2 and over seeded initial perturbations, searches the
 literal model's gains at random, and writes the markdown, its figures and a JSON of every
 number. Raw sweep tables go to ``data_dir`` (resumable, like any sweep).
+
+One module for one document (about 690 lines): each section's runs sit beside the text that
+reports them, so a number and its sentence change together.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from . import plotting
 from .integrate import STATUS_NAMES
 from .scenario import Scenario, preset
 from .simulation import Result, control_inputs, fig1_claims, reference_along, simulate, theorem_condition
-from .sweep import parse_sweep, recheck_summary, sweep
+from .sweeps import parse_sweep, recheck_summary, sweep
 
 LAST_WINDOW = 5.0  # seconds over which the "last-5-s" velocity error is taken
 
@@ -391,7 +394,8 @@ def reproduction(
 def _tune_literal(settings: Settings, out: pathlib.Path, progress: bool, horizon: dict) -> dict:
     """Gradient descent on the literal model's gains over a short horizon, then the tuned
     gains over the full one."""
-    from .tune import parse_tune, tune
+    from .population import member_values, tune
+    from .tuning import parse_tune, tuned_scenario
 
     spec = parse_tune(
         {
@@ -406,9 +410,10 @@ def _tune_literal(settings: Settings, out: pathlib.Path, progress: bool, horizon
             "options": {"checkpoint_every": 250},
         }
     )
-    result = tune(spec, out, progress=progress, finish=False)
+    result = tune(spec, out, progress=progress, finish=False)  # one start: a population of one
     first, last = result.history[0], result.history[-1]
-    full_row, _ = run_row("literal model, tuned gains", result.tuned_scenario.replace(**horizon))
+    tuned = member_values(result.final, 0)
+    full_row, _ = run_row("literal model, tuned gains", tuned_scenario(spec, tuned).replace(**horizon))
     return {
         "horizon": settings.tune_t_final,
         "steps": last["step"],
@@ -417,7 +422,7 @@ def _tune_literal(settings: Settings, out: pathlib.Path, progress: bool, horizon
         "t_stop_start": first["t_stop"],
         "t_stop_final": last["t_stop"],
         "completed_final": last["completed"],
-        "tuned": result.tuned,
+        "tuned": tuned,
         "full_horizon": full_row,
     }
 
@@ -487,7 +492,7 @@ def _recheck_paragraph(report: dict) -> str:
         "",
         "Every member that stopped under RK4 (dt = 1e-3) in the sweeps of this report was rerun "
         "with the adaptive integrator (tsit5, rtol 1e-8, atol 1e-10, dt_min 1e-10, at most "
-        f'{RECHECK["max_steps"]:,} step attempts; README "Integrators"). RK4\'s verdicts against '
+        f'{RECHECK["max_steps"]:,} step attempts; docs/simulate.md, "Integrators"). RK4\'s verdicts against '
         "the recheck's:",
         "",
         "| study | members | RK4 stops | still stopped after the recheck | now completed |",
@@ -629,7 +634,7 @@ def render_markdown(report: dict) -> str:
         "",
         "## Modifications",
         "",
-        "Each is an option of `[modifications]` (off by default; see the README for the equations "
+        "Each is an option of `[modifications]` (off by default; see docs/MODEL.md for the equations "
         "and their origin). First, each alone on the literal model:",
         "",
     ]

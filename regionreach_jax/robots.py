@@ -20,7 +20,7 @@ Models:
 Layout: arrays are robot-major with the component (or parameter) index on axis 1 —
 ``x: [N, 2, *B]``, ``θ: [N, P, *B]`` — and any trailing axes ``*B`` are ensemble members
 (empty for a single run). Model functions see lists of component arrays ``[N, *B]``, so all
-arithmetic is elementwise and vectorises along the members (see ``sweep.py``).
+arithmetic is elementwise and vectorises along the members (see ``ensemble.py``).
 """
 
 from __future__ import annotations

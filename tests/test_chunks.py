@@ -11,7 +11,7 @@ import time
 import pytest
 
 from regionreach_jax import chunks, cli, executors
-from regionreach_jax import sweep as sw
+from regionreach_jax import sweeps as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05, "save_every": 10}}
 ETAS = {"axes": {"gains.eta": {"values": [0.5, 1.0, 2.0, 4.0, 8.0]}}}
@@ -245,7 +245,7 @@ def test_compile_cache_serves_a_repeated_run(tmp_path):
 def test_dask_is_imported_only_when_asked():
     """The default install needs no dask: the package, its sweeps and its CLI never import it."""
     script = (
-        "import sys, regionreach_jax, regionreach_jax.sweep, regionreach_jax.cli\n"
+        "import sys, regionreach_jax, regionreach_jax.sweeps, regionreach_jax.cli\n"
         "from regionreach_jax import cli\n"
         "cli.build_parser().parse_args(['sweep', 'f.toml', '--out', 'o'])\n"
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('dask', 'distributed')))\n"

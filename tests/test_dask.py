@@ -15,7 +15,7 @@ import pytest
 distributed = pytest.importorskip("distributed")
 
 from regionreach_jax import dask_cluster  # noqa: E402
-from regionreach_jax import sweep as sw  # noqa: E402
+from regionreach_jax import sweeps as sw  # noqa: E402
 
 # paper-stabilized never escapes, so every member steps the whole horizon: 1 s is about
 # 0.15 s of stepping per one-member chunk, long enough to kill a worker inside one.

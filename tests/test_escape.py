@@ -146,7 +146,7 @@ def test_forced_steps_pass_a_jump_of_the_torque():
     t = 8.1127 s robot 6's torque jumps by about 108 (the vector field evaluated on either
     side, measured). At atol 1e-10 tsit5's step halves toward the jump until it falls below
     dt_min = 1e-10 and the run stalls; forced through at dt_min, the run completes."""
-    from regionreach_jax import sweep as sw
+    from regionreach_jax import sweeps as sw
 
     spec = sw.load_sweep(ROOT / "sweeps" / "stabilized_random.toml")
     member = sw.member_scenario(spec, 267).replace(

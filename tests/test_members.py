@@ -9,7 +9,7 @@ import pytest
 
 import regionreach_jax as rr
 from regionreach_jax import chunks, ensemble, members
-from regionreach_jax import sweep as sw
+from regionreach_jax import sweeps as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05}}
 

@@ -10,7 +10,7 @@ import pytest
 
 import regionreach_jax as rr
 from regionreach_jax import population as pop
-from regionreach_jax import tune as tune_lib
+from regionreach_jax import tuning as tune_lib
 
 ENTRIES = {
     "gains.K": {"range": [1.0, 100.0]},
@@ -102,7 +102,6 @@ def test_init_from_takes_the_top_rows_of_a_sweep(tmp_path):
             {"parameters": {"gains.beta0": {"range": [0.1, 10.0], "bounds": [0.5, 5.0]}}},
             r"strictly inside any bounds",
         ),
-        ({"robust": {"perturbations": 2}}, r"population: a batched tune runs the base initial conditions"),
     ],
 )
 def test_bad_population_settings_get_clear_errors(extra, message):
@@ -122,8 +121,6 @@ def test_bad_starting_tables_get_clear_errors(tmp_path):
         pop.from_results(spec, tmp_path, 2)
     with pytest.raises(ValueError, match=r"--screen 4: too few members to pick the top 8"):
         pop.screen_then_refine(tune_lib.parse_tune(tune_data(population={"size": 3, "top": 8})), members=4)
-    with pytest.raises(ValueError, match=r"this tune file describes a population; run it with"):
-        tune_lib.tune(spec)
     unranged = tune_lib.parse_tune(tune_data(parameters={"gains.beta0": {}}))
     with pytest.raises(ValueError, match=r"parameters.gains.beta0: a population needs a range"):
         pop.draw(unranged, 4, 0)

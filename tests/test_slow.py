@@ -29,7 +29,7 @@ def test_float32_escapes_within_the_float64_spread_of_round_off_sized_perturbati
     (about float32's round-off), 31 escape in 0.97-1.05 s and one at 1.94 s (measured).
     Float32's escape time must lie in that spread, and most runs must escape close together.
     """
-    from regionreach_jax import sweep as sw
+    from regionreach_jax import sweeps as sw
 
     base = {"base": "paper", "overrides": {"t_final": 2.5}}
     m32 = rr.simulate(rr.preset("paper").replace(t_final=2.5), dtype=jnp.float32).metrics

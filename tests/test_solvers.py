@@ -10,7 +10,7 @@ from conftest import closing_pair
 
 import regionreach_jax as rr
 from regionreach_jax import controller, ensemble, integrate, solvers
-from regionreach_jax import sweep as sw
+from regionreach_jax import sweeps as sw
 
 ADAPTIVE = {"options.integrator": "tsit5", "options.rtol": 1e-8}
 

@@ -9,7 +9,7 @@ from conftest import STIFF
 
 import regionreach_jax as rr
 from regionreach_jax import ensemble
-from regionreach_jax import sweep as sw
+from regionreach_jax import sweeps as sw
 
 BASE = {"base": "paper", "overrides": {"t_final": 0.05, "save_every": 10}}
 CHUNK = 4
@@ -201,7 +201,7 @@ def test_two_host_devices_equal_one(mixed_rows, tmp_path):
 
     script = (
         "import jax, json; jax.config.update('jax_enable_x64', True)\n"
-        "from regionreach_jax import sweep as sw\n"
+        "from regionreach_jax import sweeps as sw\n"
         "assert len(jax.local_devices()) == 2\n"
         f"spec = sw.parse_sweep({json.dumps({**BASE, **MIXED})})\n"
         f"print(json.dumps(sw.sweep(spec, chunk_size={CHUNK})))\n"

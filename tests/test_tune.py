@@ -10,7 +10,8 @@ import pytest
 from conftest import in_escape_band
 
 from regionreach_jax import cli
-from regionreach_jax import tune as tune_lib
+from regionreach_jax import population as pop
+from regionreach_jax import tuning as tune_lib
 
 # η is checked separately: with rho floored near 1 (so rho_min matters) it has no effect.
 GAINS = ["gains.K", "gains.Gamma", "gains.gamma", "gains.alpha0", "gains.beta0", "gains.l[0]"]
@@ -136,27 +137,31 @@ def test_a_diverging_run_scores_worse_than_any_completed_one_with_finite_gradien
     assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
 
 
-def test_the_guard_rejects_non_finite_steps_and_halves_the_step():
+def test_the_guard_sends_a_non_finite_step_back_and_halves_only_that_members_step():
     import optax
 
-    # A bowl whose loss is NaN beyond u = 1.5: the first Adam step (size 3, to u = 2) lands there.
-    def value_and_grad(u):
-        x = u["x"]
-        value = jnp.where(x > 1.5, jnp.nan, (x - 1.0) ** 2)
-        return (value, {}), {"x": jnp.where(x > 1.5, jnp.nan, 2 * (x - 1.0))}
+    # A bowl whose loss is NaN on (1.5, 2.5): member 0's first Adam step (size 3, from -1 to 2)
+    # lands there, member 1's (from 4 to 1) does not.
+    def engine(u, frozen):
+        x = jnp.asarray(u["x"])
+        bad = (x > 1.5) & (x < 2.5)
+        values = jnp.where(bad, jnp.nan, (x - 1.0) ** 2)
+        return np.asarray(values), {}, {"x": np.asarray(jnp.where(bad, jnp.nan, 2 * (x - 1.0)))}
 
-    seen = []
-    u, _ = tune_lib.optimize(
-        value_and_grad,
-        {"x": jnp.asarray(-1.0)},
-        optax.adam(3.0),
-        3,
-        on_step=lambda step, u, s, lr, vt, g, rejected: seen.append((step, float(u["x"]), lr, rejected)),
-    )
-    assert seen[1][3] >= 1 and seen[1][2] < 1.0  # step 1 was retried with a smaller step
-    assert all(np.isfinite(x) and x <= 1.5 for _, x, _, _ in seen)
-    with pytest.raises(FloatingPointError, match="starting point"):
-        tune_lib.optimize(value_and_grad, {"x": jnp.asarray(2.0)}, optax.adam(0.1), 1)
+    optimizer = optax.adam(3.0)
+    update = jax.jit(jax.vmap(optimizer.update, in_axes=-1, out_axes=-1))
+    u = {"x": jnp.asarray([-1.0, 4.0])}
+    frozen = np.zeros(2, bool)
+    values, terms, grads = engine(u, frozen)
+    point = (u, jax.vmap(optimizer.init, in_axes=-1, out_axes=-1)(u), values, terms, grads)
+    point, lr_scale, ok = pop.guarded_step(engine, update, point, np.ones(2), frozen)
+    assert ok.tolist() == [False, True] and lr_scale.tolist() == [0.5, 1.0]
+    assert np.allclose(point[0]["x"], [-1.0, 1.0])  # member 0 went back, member 1 moved
+    point, lr_scale, ok = pop.guarded_step(engine, update, point, lr_scale, frozen)
+    assert ok.tolist() == [True, True] and np.isclose(point[0]["x"][0], 0.5)  # half the step
+    with pytest.raises(FloatingPointError, match=r"members \[0\]: the starting point"):
+        start_values, _, start_grads = engine({"x": jnp.asarray([2.0, 0.0])}, frozen)
+        pop.check_start(start_values, start_grads, frozen)
 
 
 TUNE_FILE = """
@@ -182,13 +187,13 @@ def test_tuning_lowers_the_loss_and_resumes_the_same_history(tmp_path):
     path = tmp_path / "tune.toml"
     path.write_text(TUNE_FILE)
     spec = tune_lib.load_tune(path)
-    full = tune_lib.tune(spec, tmp_path / "full", finish=False)
+    full = pop.tune(spec, tmp_path / "full", finish=False)
     losses = [row["loss"] for row in full.history]
     assert len(losses) == 7 and losses[-1] < 0.7 * losses[0]  # measured: 41.5 -> 24.4
     assert np.polyfit(np.arange(len(losses)), losses, 1)[0] < 0  # downhill on average
-    part = tune_lib.tune(spec, tmp_path / "part", max_steps=3, finish=False)
+    part = pop.tune(spec, tmp_path / "part", max_steps=3, finish=False)
     assert [row["step"] for row in part.history] == [0, 1, 2, 3]
-    resumed = tune_lib.tune(spec, tmp_path / "part", finish=False)
+    resumed = pop.tune(spec, tmp_path / "part", finish=False)
     assert resumed.history == full.history
     assert (tmp_path / "part" / "history.csv").read_text() == (tmp_path / "full" / "history.csv").read_text()
 
@@ -244,8 +249,11 @@ def test_robust_loss_is_the_mean_over_seeded_perturbations(tmp_path):
     mean, _ = tune_lib.objective(spec, seeds=[0, 1])(u0)
     singles = [float(tune_lib.objective(spec, seeds=[s])(u0)[0]) for s in (0, 1)]
     assert float(mean) == pytest.approx(np.mean(singles), rel=1e-12)
-    result = tune_lib.tune(spec, tmp_path, finish=False)
-    assert result.holdout["seeds"] == [2] and np.isfinite(result.holdout["loss_tuned"])
+    result = pop.tune(spec, tmp_path, finish=False)
+    lanes = pop.Engine(spec, 1, jnp.float64, seeds=[0, 1])  # the tuner's: a lane per seed
+    batched, _, _ = lanes({k: v[..., None] for k, v in u0.items()}, gradient=False)
+    assert float(batched[0]) == pytest.approx(float(mean), rel=1e-9)
+    assert result.holdout["seeds"] == [2] and np.all(np.isfinite(result.holdout["loss_tuned"]))
 
 
 @pytest.mark.parametrize(

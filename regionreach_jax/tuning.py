@@ -1,4 +1,10 @@
-"""Gradient-based gain tuning through the whole rollout: ``tune(spec) -> TuneResult``.
+"""Tune files and the loss that tuning descends: ``parse_tune``/``load_tune`` -> ``TuneSpec``,
+``make_loss`` and ``objective`` (one start's loss and gradient, for checks). The one tuning
+loop, for a single start and for populations, is :func:`population.tune`.
+
+About 710 lines because the tune file and the loss are one contract: every key the file
+accepts (parameters, transforms, bounds, loss kinds and margins) is read here next to the
+loss term it sets.
 
 The loss is carried through the time-stepping core (``integrate.solve``) as running
 integrals (no saved trajectory), so its gradient is one reverse pass over a ``lax.scan``.
@@ -29,7 +35,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
-import json
 import math
 import pathlib
 
@@ -41,7 +46,7 @@ import optax
 from . import integrate, regions
 from .controller import Config, Params
 from .scenario import MODIFICATION_NUMBERS, Scenario
-from .sweep import base_scenario, perturbed_initial_conditions, read_toml
+from .sweeps import base_scenario, perturbed_initial_conditions, read_toml
 
 # Dotted scenario key -> path of the Params leaf it sets.
 TUNABLE = {
@@ -585,10 +590,6 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
         sweep_base={k: data[k] for k in ("base", "overrides") if k in data},
         base_dir=str(base_dir) if base_dir is not None else None,
     )
-    if spec.population is not None and spec.perturbations:
-        raise ValueError(
-            "population: a batched tune runs the base initial conditions (drop robust.perturbations)"
-        )
     for p in spec.parameters:  # start values must be valid in their coordinates
         p.to_unconstrained(spec.start_values()[p.key])
     return spec
@@ -685,103 +686,6 @@ def holdout_seeds(spec: TuneSpec) -> list[int]:
     return list(range(spec.perturbations, spec.perturbations + spec.holdout))
 
 
-@dataclasses.dataclass
-class TuneResult:
-    """What :func:`tune` returns: the history, the tuned scenario and its metrics."""
-
-    history: list[dict]
-    start: dict
-    tuned: dict
-    tuned_scenario: Scenario
-    final_metrics: dict | None = None
-    holdout: dict | None = None
-
-
-def _finite(tree) -> bool:
-    return all(bool(np.all(np.isfinite(np.asarray(leaf)))) for leaf in jax.tree.leaves(tree))
-
-
-def _values(spec: TuneSpec, u) -> dict:
-    by_key = {p.key: p for p in spec.parameters}
-    return {k: np.asarray(by_key[k].to_value(jnp.asarray(v))).tolist() for k, v in u.items()}
-
-
-def _history_row(step, value, terms, values, grad_norm, lr_scale, rejected) -> dict:
-    row = {"step": step, "loss": float(value)}
-    row |= {name: float(terms[name]) for name in terms if name != "completed"}
-    row["completed"] = bool(terms["completed"] >= 0.5)
-    for key, v in values.items():
-        if isinstance(v, list):
-            row |= {f"{key}[{i}]": float(x) for i, x in enumerate(v)}
-        else:
-            row[key] = float(v)
-    row |= {"grad_norm": float(grad_norm), "lr_scale": lr_scale, "rejected": rejected}
-    return row
-
-
-def optimize(value_and_grad, u0: dict, optimizer, steps: int, *, state=None, on_step=None, max_retries=8):
-    """The descent loop with the non-finite guard (host side, so it is testable alone).
-
-    ``value_and_grad(u) -> ((loss, terms), grads)``. A step whose new point gives a non-finite
-    loss or gradient is rejected: the parameters go back, the step is halved and retried.
-    ``state``: ``(step, u, opt_state, lr_scale)`` to resume from. ``on_step(step, u, opt_state,
-    lr_scale, (loss, terms), grads, rejected)`` is called after each accepted evaluation.
-    Returns the final ``(u, opt_state)``.
-    """
-    if state is None:
-        step, u, opt_state, lr_scale = 0, u0, optimizer.init(u0), 1.0
-    else:
-        step, u, opt_state, lr_scale = state
-    (value, terms), grads = value_and_grad(u)
-    if not (_finite(value) and _finite(grads)):
-        raise FloatingPointError("the starting point gives a non-finite loss or gradient")
-    if on_step is not None and state is None:
-        on_step(step, u, opt_state, lr_scale, (value, terms), grads, 0)
-    while step < steps:
-        updates, new_state = optimizer.update(grads, opt_state, u)
-        rejected = 0
-        while True:
-            scale = lr_scale
-            trial = jax.tree.map(lambda p, d, scale=scale: p + scale * d, u, updates)
-            (t_value, t_terms), t_grads = value_and_grad(trial)
-            if _finite(t_value) and _finite(t_grads):
-                break
-            rejected += 1
-            lr_scale *= 0.5
-            if rejected > max_retries:
-                raise FloatingPointError(
-                    f"step {step + 1}: non-finite loss after {max_retries} step halvings"
-                )
-        step += 1
-        u, opt_state, value, terms, grads = trial, new_state, t_value, t_terms, t_grads
-        if on_step is not None:
-            on_step(step, u, opt_state, lr_scale, (value, terms), grads, rejected)
-    return u, opt_state
-
-
-def _save_checkpoint(path: pathlib.Path, step, u, opt_state, lr_scale, history):
-    leaves = jax.tree.leaves((u, opt_state))
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp, *[np.asarray(leaf) for leaf in leaves], meta=json.dumps({"step": step, "lr_scale": lr_scale})
-    )
-    tmp.replace(path)
-    _write_history(history, path.parent / "history.csv")
-
-
-def _load_checkpoint(path: pathlib.Path, u0, optimizer):
-    template = (u0, optimizer.init(u0))
-    with np.load(path) as data:
-        meta = json.loads(str(data["meta"]))
-        leaves = [data[f"arr_{i}"] for i in range(len(jax.tree.leaves(template)))]
-    treedef = jax.tree.structure(template)
-    like = jax.tree.leaves(template)
-    u, opt_state = jax.tree.unflatten(
-        treedef, [jnp.asarray(v, dtype=jnp.asarray(t).dtype) for v, t in zip(leaves, like)]
-    )
-    return meta["step"], u, opt_state, meta["lr_scale"]
-
-
 def _write_history(history: list[dict], path: pathlib.Path):
     if not history:
         return
@@ -793,174 +697,18 @@ def _write_history(history: list[dict], path: pathlib.Path):
     tmp.replace(path)
 
 
-def _read_history(path: pathlib.Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with path.open() as fh:
-        rows = list(csv.DictReader(fh))
-    parsed = []
-    for row in rows:
-        out = {}
-        for k, v in row.items():
-            if k in ("step", "rejected"):
-                out[k] = int(v)
-            elif k == "completed":
-                out[k] = v == "True"
-            else:
-                out[k] = float(v)
-        parsed.append(out)
-    return parsed
-
-
 def tuned_scenario(spec: TuneSpec, values: dict) -> Scenario:
     name = spec.base.name
     return spec.base.replace(name=name if name.endswith("-tuned") else f"{name}-tuned", **values)
-
-
-def tune(
-    spec: TuneSpec,
-    out_dir=None,
-    *,
-    steps: int | None = None,
-    dtype=None,
-    progress: bool = False,
-    max_steps: int | None = None,
-    finish: bool = True,
-) -> TuneResult:
-    """Descend the loss from the base scenario's values of ``spec.parameters``.
-
-    With ``out_dir`` the optimiser state is saved after every step (``checkpoint.npz``, with
-    ``history.csv``) and a rerun resumes where it stopped; at the end ``tuned.toml``,
-    ``final_metrics.json`` (the tuned scenario rerun by :func:`simulate`), ``loss_curve.png``
-    and ``before_after.png`` are written. ``max_steps`` stops after that many new steps (to
-    test resumption); ``finish=False`` skips the final rerun and figures.
-    """
-    from .simulation import simulate
-
-    if spec.population is not None:
-        raise ValueError(
-            "population: this tune file describes a population; run it with "
-            "regionreach_jax.population.run(spec, out_dir) (what `regionreach tune` does)"
-        )
-    dtype = jnp.dtype(dtype or jnp.result_type(float))
-    steps = steps or spec.steps
-    u0 = {
-        p.key: jnp.asarray(p.to_unconstrained(v), dtype)
-        for p, v in zip(spec.parameters, spec.start_values().values())
-    }
-    value_and_grad = objective(spec, dtype, seeds=training_seeds(spec), gradient=True)
-    optimizer = make_optimizer(spec)
-    out = pathlib.Path(out_dir) if out_dir is not None else None
-    checkpoint = None
-    history: list[dict] = []
-    state = None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "tune.toml").write_text(spec.source or "")
-        (out / "base_scenario.toml").write_text(spec.base.to_toml())
-        checkpoint = out / "checkpoint.npz"
-        if checkpoint.exists():
-            state = _load_checkpoint(checkpoint, u0, optimizer)
-            history = [row for row in _read_history(out / "history.csv") if row["step"] <= state[0]]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=steps, initial=state[0] if state else 0, desc="tune", unit="step")
-    new_steps = {"n": 0}
-
-    class _Stop(Exception):
-        pass
-
-    def on_step(step, u, opt_state, lr_scale, value_terms, grads, rejected):
-        value, terms = value_terms
-        grad_norm = float(optax.tree.norm(grads))
-        history.append(_history_row(step, value, terms, _values(spec, u), grad_norm, lr_scale, rejected))
-        if checkpoint is not None:
-            _save_checkpoint(checkpoint, step, u, opt_state, lr_scale, history)
-        if bar is not None:
-            if step > 0:
-                bar.update(1)
-            bar.set_postfix_str(f"loss {float(value):.4g}")
-        if step > 0:
-            new_steps["n"] += 1
-            if max_steps is not None and new_steps["n"] >= max_steps and step < steps:
-                raise _Stop
-
-    try:
-        u, _ = optimize(value_and_grad, u0, optimizer, steps, state=state, on_step=on_step)
-    except _Stop:
-        u = None
-    if bar is not None:
-        bar.close()
-    if u is None:  # interrupted on purpose: the checkpoint holds the state
-        return TuneResult(history, _values(spec, u0), {}, spec.base)
-    start, tuned = _values(spec, u0), _values(spec, u)
-    scenario = tuned_scenario(spec, tuned)
-    result = TuneResult(history, start, tuned, scenario)
-    if spec.holdout:
-        held = objective(spec, dtype, seeds=holdout_seeds(spec))
-        before, _ = held(u0)
-        after, _ = held(u)
-        result.holdout = {
-            "seeds": holdout_seeds(spec),
-            "loss_start": float(before),
-            "loss_tuned": float(after),
-        }
-    if finish:
-        after_run = simulate(scenario, dtype=dtype)
-        result.final_metrics = after_run.metrics
-        if out is not None:
-            from . import plotting
-
-            scenario.save(out / "tuned.toml")
-            summary = {
-                "start": start,
-                "tuned": tuned,
-                "loss_start": history[0]["loss"],
-                "loss_final": history[-1]["loss"],
-                "holdout": result.holdout,
-                "metrics": after_run.metrics,
-            }
-            (out / "final_metrics.json").write_text(json.dumps(after_run.metrics, indent=2) + "\n")
-            (out / "tune_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-            plotting.loss_curve(history, out / "loss_curve.png")
-            before_run = simulate(spec.base, dtype=dtype)
-            plotting.before_after(before_run, after_run, out / "before_after.png")
-    return result
-
-
-def summary_lines(result: TuneResult) -> list[str]:
-    h = result.history
-    lines = [
-        f"loss {h[0]['loss']:.4g} -> {h[-1]['loss']:.4g} in {h[-1]['step']} steps "
-        f"(x{h[0]['loss'] / max(h[-1]['loss'], 1e-300):.3g} lower)",
-    ]
-    for key in result.tuned:
-        lines.append(f"  {key}: {result.start[key]} -> {result.tuned[key]}")
-    if result.holdout:
-        lines.append(
-            f"held-out seeds {result.holdout['seeds']}: loss {result.holdout['loss_start']:.4g} -> "
-            f"{result.holdout['loss_tuned']:.4g}"
-        )
-    if result.final_metrics:
-        m = result.final_metrics
-        lines.append(
-            f"tuned rerun: {'completed' if m['completed'] else 'stopped'}; "
-            f"min distance {m['min_distance']:.3g}, "
-            f"inside {m['fraction_inside_final']:.3g}, final min distance {m['final_min_distance']:.3g}, "
-            f"velocity error {m['final_max_velocity_error']:.3g}"
-        )
-    return lines
 
 
 __all__ = [
     "LossSettings",
     "Parameter",
     "TuneSpec",
-    "TuneResult",
     "make_loss",
     "parse_tune",
     "load_tune",
-    "tune",
+    "objective",
+    "tuned_scenario",
 ]
