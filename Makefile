@@ -16,18 +16,22 @@ demo: $(STAMP)
 	$(BIN)/regionreach simulate --preset paper --out out/paper
 
 # The whole suite, the slow checks of the headline claims included (what CI runs), in two
-# processes: one process compiling every program of the suite crashed inside XLA's compiler
-# (a segfault, then an abort, at 6.8 GB resident) after some 150 tests.
+# runs: one process compiling every program of the suite crashed inside XLA's compiler
+# (a segfault, then an abort, at 6.8 GB resident) after some 150 tests. Each run spreads its
+# tests over TEST_WORKERS processes (pytest-xdist): the suite is compile-bound and XLA
+# compiles on one thread, so 2 workers on 2 cores took the fast tests from 23.4 to 14.8 min.
+# A test file stays in one worker (--dist loadfile), so its module fixtures compile once.
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -m 'not slow'
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m 'not slow'
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist load -m slow
 
 # The quick development loop: everything but the tests marked slow.
 test-fast: $(STAMP)
-	$(BIN)/python -m pytest -q -m 'not slow'
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m 'not slow'
 
 test-slow: $(STAMP)
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist load -m slow
 
 # The fast tests in a separate venv with every dependency at exactly its floor in pyproject.toml.
 MIN_VENV := .venv-min
