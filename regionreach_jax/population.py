@@ -46,12 +46,12 @@ from .tuning import (
     Parameter,
     Population,
     TuneSpec,
-    _ic,
     _with_values,
     _write_history,
     holdout_seeds,
     make_loss,
     make_optimizer,
+    seeded_starts,
     training_seeds,
     tuned_scenario,
 )
@@ -289,8 +289,12 @@ class Engine:
         self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))
         params = scenario.params(dtype)
         if self.seeds:
-            lanes_params = [_perturbed(params, scenario, spec, s, dtype) for s in self.seeds] * size
-            self.base = ensemble._pad_members(ensemble.stack_members(lanes_params), self.padded)
+            x0s, v0s = seeded_starts(spec, self.seeds, dtype)
+            per_seed = [
+                dataclasses.replace(params, init=dataclasses.replace(params.init, x0=x0, v0=v0))
+                for x0, v0 in zip(x0s, v0s)
+            ]
+            self.base = ensemble._pad_members(ensemble.stack_members(per_seed * size), self.padded)
         else:
             self.base = broadcast_members(params, self.padded)
         self.spec = spec
@@ -321,13 +325,6 @@ class Engine:
             return leaf.reshape(leaf.shape[:-1] + (self.size, repeat)).mean(axis=-1)
 
         return per_member(values), jax.tree.map(per_member, terms), jax.tree.map(per_member, grads)
-
-
-def _perturbed(params: Params, scenario, spec: TuneSpec, seed: int, dtype) -> Params:
-    """``params`` started from the seeded perturbation ``seed`` of the initial conditions."""
-    x0, v0 = sweep_lib.perturbed_initial_conditions(scenario, _ic(spec), seed)
-    init = dataclasses.replace(params.init, x0=jnp.asarray(x0, dtype), v0=jnp.asarray(v0, dtype))
-    return dataclasses.replace(params, init=init)
 
 
 # ----------------------------------------------------------------------------- claims of members
@@ -505,6 +502,8 @@ def tune_population(
     final = to_values(spec, u)
     best = int(np.argmin(values))
     result = TuneResult(history, starts, final, values, best)
+    if max_steps is not None and step < steps and new_steps >= max_steps:
+        return result  # interrupted on purpose: the checkpoint holds the state
     if spec.holdout:  # the same members on initial conditions they were not tuned on
         held = Engine(spec, size, dtype, seeds=holdout_seeds(spec))
         before = held(to_unconstrained(spec, starts, dtype), gradient=False)[0]
@@ -513,8 +512,6 @@ def tune_population(
             "loss_start": before.tolist(),
             "loss_tuned": held(u, gradient=False)[0].tolist(),
         }
-    if max_steps is not None and step < steps and new_steps >= max_steps:
-        return result  # interrupted on purpose: the checkpoint holds the state
     if finish:
         _finish(spec, result, out, dtype)
     return result

@@ -645,14 +645,18 @@ def _compiled(cfg, settings, checkpoint_every, parameters, gradient: bool, safe_
     return jax.jit(jax.value_and_grad(f, has_aux=True) if gradient else f)
 
 
+def seeded_starts(spec: TuneSpec, seeds, dtype) -> tuple[jax.Array, jax.Array]:
+    """``x0s, v0s``: the seeded perturbations ``seeds`` of the base's initial conditions
+    (``robust``), stacked along a leading seed axis."""
+    ics = [perturbed_initial_conditions(spec.base, _ic(spec), s) for s in seeds]
+    return tuple(jnp.asarray(np.array([ic[k] for ic in ics]), dtype) for k in (0, 1))
+
+
 def _arguments(spec: TuneSpec, dtype, seeds):
     base_params = spec.base.params(dtype)
     if not seeds:
         return base_params, None, None
-    ics = [perturbed_initial_conditions(spec.base, _ic(spec), s) for s in seeds]
-    x0s = jnp.asarray(np.array([ic[0] for ic in ics]), dtype)
-    v0s = jnp.asarray(np.array([ic[1] for ic in ics]), dtype)
-    return base_params, x0s, v0s
+    return (base_params, *seeded_starts(spec, seeds, dtype))
 
 
 def objective(
