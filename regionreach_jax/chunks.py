@@ -39,6 +39,9 @@ CLAIM_LEASE_S = 120.0
 another host has not refreshed it for this long is taken over; its holder refreshes it every
 quarter lease from a heartbeat thread. On the same host a claim is taken over once its
 process has died."""
+UNREADABLE_CLAIM_S = 5.0
+"""A claim that does not parse (its writer died mid-write, or a disk filled) is taken over
+after this long: claims are linked into place whole, so it can never become readable."""
 
 
 class ChunksFailed(RuntimeError):
@@ -313,10 +316,14 @@ class Claims:
 
     def _stale(self, path: pathlib.Path) -> bool:
         try:
-            holder = json.loads(path.read_text())
             age = time.time() - path.stat().st_mtime
-        except (OSError, ValueError):  # just created (still empty) or just released
+            text = path.read_text()
+        except OSError:  # just released
             return False
+        try:
+            holder = json.loads(text)
+        except ValueError:  # claims appear whole (try_claim), so this one's writer failed
+            return age > UNREADABLE_CLAIM_S
         if holder.get("host") == self.me["host"]:
             if holder.get("pid") == os.getpid():  # a claim of an earlier process with our pid
                 return True
@@ -338,12 +345,16 @@ class Claims:
                 grave.unlink()
             except FileNotFoundError:
                 return False
+        # Written whole, then linked into place (exclusive, like O_EXCL): a process killed
+        # between creating a claim and writing it left an empty claim nobody took over.
+        tmp = _unique_tmp(path)
+        tmp.write_text(json.dumps(self.me))
         try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            os.link(tmp, path)
         except FileExistsError:
             return False
-        with os.fdopen(fd, "w") as fh:
-            json.dump(self.me, fh)
+        finally:
+            tmp.unlink()
         with self.lock:
             self.held.add(chunk_id)
         return True

@@ -136,6 +136,29 @@ def test_claims_share_chunks_and_survive_their_holders(etas, reference, tmp_path
     assert not list(p.out.rglob("*.claim")) and not list(p.out.rglob("*.tmp"))
 
 
+def test_an_unreadable_claim_is_taken_over_and_claims_appear_whole(etas, reference, tmp_path):
+    """A claim left empty (a process killed between creating and writing it, as a SIGKILL
+    after the first chunk once did) held its chunk forever; now an unreadable claim older
+    than a few seconds is stale, and a new claim is linked into place with its holder."""
+    p = sw.plan(etas, tmp_path, chunk_size=CHUNK)
+    empty = sw.chunk_path(tmp_path, 0).with_suffix(".claim")
+    empty.write_text("")
+    old = time.time() - 2 * chunks.UNREADABLE_CLAIM_S
+    os.utime(empty, (old, old))
+    fresh = sw.chunk_path(tmp_path, 1).with_suffix(".claim")
+    fresh.write_text("")
+    claims = chunks.Claims(p.out)
+    try:
+        assert claims.try_claim(0) and json.loads(empty.read_text()) == claims.me
+        assert not claims.try_claim(1)  # a claim may be seconds old when its writer is slow
+        os.utime(fresh, (old, old))
+        assert claims.try_claim(1)
+        assert not list(p.out.rglob("*.tmp"))
+    finally:
+        claims.close()
+    assert sw.sweep(etas, tmp_path, chunk_size=CHUNK) == reference[0]
+
+
 def test_slurm_array_index_and_count():
     env = {"SLURM_ARRAY_TASK_ID": "7", "SLURM_ARRAY_TASK_MIN": "3", "SLURM_ARRAY_TASK_COUNT": "3"}
     assert executors.slurm_process(env | {"SLURM_ARRAY_TASK_STEP": "2"}) == (2, 3)
