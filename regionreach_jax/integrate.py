@@ -906,19 +906,20 @@ def solve(
     if checkpoint_every is None or checkpoint_every >= total:
         # One plain scan: an adaptive run's attempt budget is mostly unused, so skip per attempt.
         return jax.lax.scan(skipping if cfg.adaptive else body, carry, None, length=total)[0]
-    chunks, rest = divmod(total, checkpoint_every)
+    # Equal chunks of at most checkpoint_every attempts, rounded up: the few attempts past
+    # the budget (fewer than one per chunk) are a finished run's no-ops. A separate scan for
+    # the remainder traced, compiled and differentiated the whole step a second time.
+    chunks = -(-total // checkpoint_every)
+    length = -(-total // chunks)
 
     @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(_CONTROL_NAME))
     def chunk(c, _):
         def run(c):
-            return jax.lax.scan(body, c, None, length=checkpoint_every)[0]
+            return jax.lax.scan(body, c, None, length=length)[0]
 
         return jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, run, c), None
 
-    carry = jax.lax.scan(chunk, carry, None, length=chunks)[0]
-    if rest:
-        carry = jax.lax.scan(body, carry, None, length=rest)[0]
-    return carry
+    return jax.lax.scan(chunk, carry, None, length=chunks)[0]
 
 
 def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int = 20, seed: int = 0):
