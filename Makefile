@@ -21,9 +21,15 @@ demo: $(STAMP)
 # tests over TEST_WORKERS processes (pytest-xdist): the suite is compile-bound and XLA
 # compiles on one thread, so 2 workers on 2 cores took the fast tests from 23.4 to 14.8 min.
 # A test file stays in one worker (--dist loadfile), so its module fixtures compile once.
+# Both runs and all their workers share one persistent compile cache (a fresh folder per
+# `make test`, removed at the end; REGIONREACH_COMPILE_CACHE set by you is used as it is):
+# the same programs recur across files, workers and the two runs.
 TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m 'not slow'
+	@set -e; if [ -z "$${REGIONREACH_COMPILE_CACHE+set}" ]; then \
+	  REGIONREACH_COMPILE_CACHE="$$(mktemp -d)"; trap 'rm -rf "$$REGIONREACH_COMPILE_CACHE"' EXIT; \
+	  export REGIONREACH_COMPILE_CACHE; fi; \
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m 'not slow'; \
 	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist load -m slow
 
 # The quick development loop: everything but the tests marked slow.

@@ -22,6 +22,12 @@ if "REGIONREACH_COMPILE_CACHE" not in os.environ:
     os.environ["REGIONREACH_COMPILE_CACHE"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+# The tests themselves read and fill that cache too: the suite is compile-bound, and many of
+# its programs are the same across files, workers (pytest-xdist) and the fast and slow runs.
+from regionreach_jax import compile_cache  # noqa: E402
+
+compile_cache.enable()
+
 import hypothesis  # noqa: E402
 import pytest  # noqa: E402
 
