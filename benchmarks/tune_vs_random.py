@@ -8,7 +8,10 @@ each method in a fresh process (so none inherits another's compiled programs):
 - **(b) gradient**: a batched multi-start population of ``--members`` (member 0 the file's
   start, the rest drawn in the ranges) descending the tune file's loss until the budget;
 - **(c) screen+refine**: random chunks for half the budget, then the top ``--members`` of
-  them (ranked by their claims) descending the loss for the other half.
+  them (ranked by their claims) descending the loss for the other half;
+- **(d) cma-es**: CMA-ES (pycma, ``pip install cma``; not a dependency of the package) on
+  the batched forward claims loss, ``--popsize`` members a generation, until the budget or
+  a loss of 0.
 
 For each: whether some member meets all four Fig. 1 claims at the tune horizon, and whether
 the chosen member (the best claim-meeting one, else the lowest loss) still meets them when
@@ -149,13 +152,73 @@ def screen_refine(spec, budget_s, members, chunk, seed=2000) -> dict:
     return _descend(spec, _values_of_rows(spec, ranked), remaining, t0, "screen+refine", rollouts)
 
 
+def _flat(spec, u: dict) -> np.ndarray:
+    """Unconstrained values by key (member axis last) as ``[P, D]``, one column per entry."""
+    columns = [
+        np.asarray(u[p.key])[i] if i is not None else np.asarray(u[p.key]) for _, p, i in pop.entries(spec)
+    ]
+    return np.stack(columns, axis=-1)
+
+
+def _unflat(spec, x: np.ndarray, dtype) -> dict:
+    columns = {column: x[:, j] for j, (column, _, _) in enumerate(pop.entries(spec))}
+    return {k: jnp.asarray(v, dtype) for k, v in pop._assemble(spec, columns).items()}
+
+
+def cma_es(spec, budget_s, popsize, seed=3000) -> dict:
+    """(d) CMA-ES (pycma) on the batched forward claims loss, in the tune file's unconstrained
+    coordinates: from the file's start, each coordinate's initial spread a quarter of its
+    draw range's width there; one generation is one batched forward rollout."""
+    import cma
+
+    t0 = time.perf_counter()
+    start = _flat(spec, pop.to_unconstrained(spec, pop.draw(spec, 1, seed), DTYPE))[0]
+    widths = []
+    for _, parameter, _ in pop.entries(spec):
+        lo, hi = (parameter.to_unconstrained(v) for v in parameter.draw_range())
+        widths.append(abs(float(hi) - float(lo)))
+    strategy = cma.CMAEvolutionStrategy(
+        start, 0.25, {"popsize": popsize, "seed": seed, "CMA_stds": widths, "verbose": -9}
+    )
+    engine = pop.Engine(spec, popsize, DTYPE)
+    best_x, best_loss, generations = start, np.inf, 0
+    while time.perf_counter() - t0 < budget_s and best_loss > 0:
+        xs = np.asarray(strategy.ask())
+        losses, _, _ = engine(_unflat(spec, xs, DTYPE), gradient=False)
+        losses = np.where(np.isfinite(losses), losses, 1e12)  # a stopped member ranks last
+        strategy.tell(list(xs), losses.tolist())
+        generations += 1
+        if losses.min() < best_loss:
+            best_loss, best_x = float(losses.min()), xs[int(np.argmin(losses))]
+    wall = time.perf_counter() - t0
+    values = pop.to_values(spec, _unflat(spec, best_x[None], DTYPE))
+    (claims,) = pop.evaluate(spec, values, DTYPE)
+    return {
+        "method": "cma-es",
+        "wall_s": wall,
+        "rollouts": generations * popsize,
+        "steps": generations,
+        "best_loss": best_loss,
+        "met_claims": claims["met"],
+        "members_meeting_claims": int(claims["met"]),
+        "met_claims_30s": _at_30s(spec, values, 0),
+        "best_velocity_error": claims["metrics"]["final_max_velocity_error"] if claims["met"] else None,
+    }
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tune", type=pathlib.Path, required=True, help="a tune file (its parameter space)")
     parser.add_argument("--budget", type=float, nargs="+", default=[60.0, 240.0], help="seconds")
     parser.add_argument("--members", type=int, default=16, help="gradient population size")
     parser.add_argument("--chunk", type=int, default=256, help="random members per sweep chunk")
-    parser.add_argument("--methods", nargs="+", default=["random", "gradient", "screen+refine"])
+    parser.add_argument("--popsize", type=int, default=32, help="CMA-ES population (one batched rollout)")
+    parser.add_argument(
+        "--methods",
+        nargs="+",
+        default=["random", "gradient", "screen+refine", "cma-es"],
+        choices=["random", "gradient", "screen+refine", "cma-es"],
+    )
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # child process: METHOD BUDGET
     args = parser.parse_args(argv)
@@ -168,6 +231,8 @@ def main(argv=None) -> dict:
             row = random_search(spec, budget, args.chunk)
         elif method == "gradient":
             row = gradient(spec, budget, args.members)
+        elif method == "cma-es":
+            row = cma_es(spec, budget, args.popsize)
         else:
             row = screen_refine(spec, budget, args.members, args.chunk)
         print(json.dumps(row))
@@ -179,7 +244,14 @@ def main(argv=None) -> dict:
     for budget in args.budget:
         for method in args.methods:
             command = [sys.executable, __file__, "--tune", str(args.tune), "--one", method, str(budget)]
-            command += ["--members", str(args.members), "--chunk", str(args.chunk)]
+            command += [
+                "--members",
+                str(args.members),
+                "--chunk",
+                str(args.chunk),
+                "--popsize",
+                str(args.popsize),
+            ]
             done = subprocess.run(command, capture_output=True, text=True)
             if done.returncode != 0:
                 raise RuntimeError(f"{method} at {budget} s failed:\n{done.stderr[-3000:]}")
