@@ -345,16 +345,10 @@ class Claims:
                 grave.unlink()
             except FileNotFoundError:
                 return False
-        # Written whole, then linked into place (exclusive, like O_EXCL): a process killed
-        # between creating a claim and writing it left an empty claim nobody took over.
-        tmp = _unique_tmp(path)
-        tmp.write_text(json.dumps(self.me))
-        try:
-            os.link(tmp, path)
-        except FileExistsError:
+        # Written whole, then published (exclusive, like O_EXCL): a process killed between
+        # creating a claim and writing it left an empty claim nobody took over.
+        if not publish(path, json.dumps(self.me)):
             return False
-        finally:
-            tmp.unlink()
         with self.lock:
             self.held.add(chunk_id)
         return True
