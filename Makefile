@@ -23,7 +23,8 @@ demo: $(STAMP)
 # A test file stays in one worker (--dist loadfile), so its module fixtures compile once.
 # Both runs and all their workers share one persistent compile cache (a fresh folder per
 # `make test`, removed at the end; REGIONREACH_COMPILE_CACHE set by you is used as it is):
-# the same programs recur across files, workers and the two runs.
+# the same programs recur across files, workers and the two runs. A clean clone on this
+# 2-vCPU VM (2026-12-18): fast 16.8 min, slow 17.4 min.
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	@set -e; if [ -z "$${REGIONREACH_COMPILE_CACHE+set}" ]; then \
