@@ -238,7 +238,13 @@ class Settings:
     @classmethod
     def quick(cls) -> Settings:
         return cls(
-            t_final=2.0, map_size=4, map_t_final=1.5, alpha0_count=4, perturbations=4, search_samples=4
+            t_final=2.0,
+            map_size=4,
+            map_t_final=1.5,
+            alpha0_count=4,
+            perturbations=4,
+            search_samples=4,
+            tune_steps=5,  # a look at the tuning study, not its result
         )
 
 
