@@ -172,9 +172,12 @@ def cma_es(spec, budget_s, popsize, seed=3000) -> dict:
     import cma
 
     t0 = time.perf_counter()
-    start = _flat(spec, pop.to_unconstrained(spec, pop.draw(spec, 1, seed), DTYPE))[0]
+    start = _flat(spec, pop.to_unconstrained(spec, pop.single_start(spec), DTYPE))[0]
     widths = []
     for _, parameter, _ in pop.entries(spec):
+        if parameter.range is None and parameter.bounds is not None:
+            widths.append(4.0)  # drawn over its bounds: a logit coordinate, whose ends are infinite
+            continue
         lo, hi = (parameter.to_unconstrained(v) for v in parameter.draw_range())
         widths.append(abs(float(hi) - float(lo)))
     strategy = cma.CMAEvolutionStrategy(
