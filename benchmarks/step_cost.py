@@ -43,8 +43,16 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 HLO_PLUMBING = {"get-tuple-element", "parameter", "tuple", "constant", "bitcast"}
 
 
+# Loops this short inside a step are the solver's stage loop (RK4: 4, Tsit5/DOPRI5: 6 stages);
+# their bodies run that many times per step, so they count that many times.
+INNER_TRIPS = 8
+
+
 def loop_body_counts(hlo_text: str) -> dict:
-    """Instruction counts of the largest while body of an optimised HLO module, by kind."""
+    """Instructions one iteration of the step loop executes, by kind, from an optimised HLO
+    module: the while body with the most, counting a nested loop of at most
+    :data:`INNER_TRIPS` known trips (the stage loop) once per trip. Conditional branches
+    (the rare bookkeeping) are not counted; a ``call`` counts as what it calls."""
     computations, name = {}, None
     for line in hlo_text.splitlines():
         header = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
@@ -55,17 +63,26 @@ def loop_body_counts(hlo_text: str) -> dict:
             name = None
         elif name is not None and " = " in line:
             computations[name].append(line)
-    bodies = {m.group(1) for m in re.finditer(r"body=%?([\w.\-]+)", hlo_text)}
-    best = None
-    for body in bodies & set(computations):
+
+    def executed(body: str) -> list[str]:
         ops = []
         for line in computations[body]:
             op = re.search(r"= (?:\S+|\([^)]*\)) ([\w\-]+)\(", line)
-            if op and op.group(1) not in HLO_PLUMBING:
-                ops.append(op.group(1))
-        if best is None or len(ops) > len(best):
-            best = ops
-    best = best or []
+            if not op or op.group(1) in HLO_PLUMBING:
+                continue
+            called = re.search(r"to_apply=%?([\w.\-]+)", line)
+            if op.group(1) == "call" and called:  # XLA:CPU wraps some loops in a call
+                ops += executed(called.group(1))
+                continue
+            ops.append(op.group(1))
+            inner = re.search(r"body=%?([\w.\-]+)", line)
+            trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
+            if op.group(1) == "while" and inner and trips and int(trips.group(1)) <= INNER_TRIPS:
+                ops += executed(inner.group(1)) * int(trips.group(1))
+        return ops
+
+    bodies = {m.group(1) for m in re.finditer(r"body=%?([\w.\-]+)", hlo_text)}
+    best = max((executed(body) for body in bodies & set(computations)), key=len, default=[])
     counts = {
         "instructions": len(best),
         "fusions": best.count("fusion"),
@@ -77,7 +94,7 @@ def loop_body_counts(hlo_text: str) -> dict:
 
 
 WORKER = r"""
-import json, os, sys, tempfile, time
+import json, os, re, sys, tempfile, time
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", True)
@@ -90,7 +107,7 @@ except ImportError:
     from regionreach_jax import sweep
     ensemble = sweep
 sys.path.insert(0, sys.argv[2])
-from step_cost import loop_body_counts
+from step_cost import INNER_TRIPS, loop_body_counts
 
 members = int(sys.argv[1])
 rows = []
@@ -110,12 +127,23 @@ def peak_flops():
     return 2 * 768**3 / seconds
 
 
-def attempt_flops(cfg, params):
-    carry = integrate.init_carry(cfg, params)
-    compiled = jax.jit(integrate.make_attempt(cfg)).lower(params, carry).compile()
+def flops(compiled):
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     return float(cost.get("flops", float("nan")))
+
+
+def attempt_flops(cfg, params):
+    # XLA's cost analysis counts a loop body once: where the stages run as a loop, the other
+    # stages' vector-field evaluations are added.
+    carry = integrate.init_carry(cfg, params)
+    compiled = jax.jit(integrate.make_attempt(cfg)).lower(params, carry).compile()
+    trips = [int(n) for n in re.findall(r'"known_trip_count":\{"n":"(\d+)"\}', compiled.as_text())]
+    stages = max([n for n in trips if n <= INNER_TRIPS], default=1)
+    field = integrate._vector_field(cfg)
+    field_fn = jax.jit(lambda y: field(0.0, y, (params, carry.neighbors)))
+    field_cost = flops(field_fn.lower(carry.state).compile())
+    return flops(compiled) + (stages - 1) * field_cost
 
 
 peak = peak_flops()

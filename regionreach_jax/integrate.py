@@ -484,7 +484,7 @@ def make_attempt(
             rate, aux = first_stage
             k1 = rate if accumulate is None else (rate, accumulate(t, y[0], aux, args[0]))
             y_new, error, k_last, aux_last, ks = solver(t, y, h, args, k1)
-            return y_new, split(error)[0], (split(k_last)[0], aux_last), aux, tuple(split(k)[0] for k in ks)
+            return y_new, split(error)[0], (split(k_last)[0], aux_last), aux, split(ks)[0]
 
     step = step_wrapper(raw_step) if step_wrapper is not None else raw_step
 

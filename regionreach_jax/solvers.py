@@ -32,20 +32,72 @@ def rk4(vector_field, dt):
       ``step(t, y, args) -> (y_next, aux)``, ``aux`` from the first stage (at ``(t, y)``).
     """
 
-    def axpy(a, x, y):
-        return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
-
     def step(t, y, args):
-        k1, aux = vector_field(t, y, args)
-        k2, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k1, y), args)
-        k3, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k2, y), args)
-        k4, _ = vector_field(t + dt, axpy(dt, k3, y), args)
-        y_next = jax.tree.map(
-            lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
-        )
-        return y_next, aux
+        def stage(carry, xs):
+            acc, k_prev = carry
+            node, weight = xs
+            y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
+            k, aux = vector_field(t + node * dt, y_stage, args)
+            acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
+            return (acc, k), aux
+
+        # Each stage's input needs only the stage before it (RK4's tableau is diagonal), so
+        # the scan carries that rate and the running sum k1 + 2 k2 + 2 k3 + k4, in that order.
+        zeros = jax.tree.map(jnp.zeros_like, y)
+        dtype = jnp.result_type(jax.tree.leaves(y)[0])
+        xs = (jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype))
+        (acc, _), aux = jax.lax.scan(stage, (zeros, zeros), xs)
+        y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
+        return y_next, jax.tree.map(lambda a: a[0], aux)
 
     return step
+
+
+_RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i is at t + c_i dt, from y + c_i dt k_{i-1}
+_RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
+
+
+def _empty_stages(y, count):
+    """Every leaf of ``y`` with a leading stage axis of ``count`` zeros."""
+    return jax.tree.map(lambda leaf: jnp.zeros((count,) + jnp.shape(leaf), jnp.result_type(leaf)), y)
+
+
+def _weighted(row, ks):
+    """``Σ_j row_j k_j`` over the leading stage axis of ``ks`` (``row`` ``[s]``)."""
+    row = row.astype(ks.dtype).reshape(row.shape + (1,) * (ks.ndim - 1))
+    return jnp.sum(row * ks, axis=0)
+
+
+def _stages(vector_field, t, y, h, args, nodes, rows, ks, *, first):
+    """Stages ``first..`` as one ``lax.scan``: ``y_i = y + h Σ_j a_ij k_j``, ``k_i = f(t + c_i h, y_i)``.
+
+    The vector field is traced once, not once per stage: a step's program (and its
+    gradient's) is then about a stage's size instead of ``s`` of them, which is what sets
+    the compile time. ``ks`` holds the stages (stacked on a leading axis; those not yet
+    computed are zeros, and zero weights skip nothing: ``0 · k`` adds exactly 0).
+
+    Returns ``(ks, y_last, aux)``: every stage, the last stage's input and each computed
+    stage's aux stacked on a leading axis.
+    """
+    count = jax.tree.leaves(ks)[0].shape[0]
+    a = np.zeros((len(nodes), count))
+    for i, row in enumerate(rows):
+        a[i, : len(row)] = row
+    nodes, a = np.asarray(nodes)[first:], a[first:]
+    index = np.arange(first, first + len(nodes))
+
+    def body(carry, xs):
+        ks, _ = carry
+        i, c, row = xs
+        yi = jax.tree.map(lambda yl, kl: yl + h * _weighted(row, kl), y, ks)
+        ki, aux = vector_field(t + c * h, yi, args)
+        ks = jax.tree.map(lambda kl, new: jax.lax.dynamic_update_index_in_dim(kl, new, i, 0), ks, ki)
+        return (ks, yi), aux
+
+    dtype = jnp.result_type(jax.tree.leaves(y)[0])
+    xs = (jnp.asarray(index), jnp.asarray(nodes, dtype), jnp.asarray(a, dtype))
+    (ks, y_last), aux = jax.lax.scan(body, (ks, y), xs)
+    return ks, y_last, aux
 
 
 # ----------------------------------------------------------------------------- embedded pairs
@@ -193,19 +245,6 @@ SOLVERS = {"rk4": None, "tsit5": TSIT5, "dopri5": DOPRI5}
 ADAPTIVE = tuple(name for name, tableau in SOLVERS.items() if tableau is not None)
 
 
-def _combine(y, h, weights, ks):
-    """``y + h Σ_j w_j k_j`` leaf by leaf (zero weights skipped); ``h`` is ``[*B]``."""
-
-    def leaf(yi, *ki):
-        acc = None
-        for w, k in zip(weights, ki):
-            if w != 0.0:
-                acc = w * k if acc is None else acc + w * k
-        return yi if acc is None else yi + h * acc
-
-    return jax.tree.map(leaf, y, *ks)
-
-
 def embedded_step(tableau: Tableau, vector_field):
     """One step of an FSAL pair.
 
@@ -213,35 +252,33 @@ def embedded_step(tableau: Tableau, vector_field):
       ``step(t, y, h, args, k1) -> (y_new, error, k_last, aux_last, ks)``: the solution, the
       error estimate (a :class:`State`-shaped pytree), the last stage's rate and aux at
       ``(t + h, y_new)``, which are the next step's ``k1`` once it is accepted, and every
-      stage's rate (for :func:`interpolate`).
+      stage's rate stacked on a leading axis (for :func:`interpolate`).
     """
+    count = len(tableau.c)
+    rows = ((),) + tableau.a + (tableau.b,)
 
     def step(t, y, h, args, k1):
-        ks = [k1]
-        for ci, row in zip(tableau.c[1:-1], tableau.a):
-            yi = _combine(y, h, row, ks)
-            ks.append(vector_field(t + ci * h, yi, args)[0])
-        y_new = _combine(y, h, tableau.b, ks)
-        k_last, aux_last = vector_field(t + h, y_new, args)
-        ks.append(k_last)
-        zero = jax.tree.map(jnp.zeros_like, y)
-        error = _combine(zero, h, tableau.b_error, ks)
-        return y_new, error, k_last, aux_last, tuple(ks)
+        ks = jax.tree.map(lambda buf, k: buf.at[0].set(k), _empty_stages(y, count), k1)
+        ks, y_new, aux = _stages(vector_field, t, y, h, args, tableau.c, rows, ks, first=1)
+        error = jax.tree.map(lambda k: h * _weighted(jnp.asarray(tableau.b_error), k), ks)
+        k_last = jax.tree.map(lambda k: k[-1], ks)
+        return y_new, error, k_last, jax.tree.map(lambda a: a[-1], aux), ks
 
     return step
 
 
 def interpolate(tableau: Tableau, y, h, ks, theta):
     """The pair's continuous extension inside a step: the state at ``t + θ h`` (``θ`` in
-    ``[0, 1]``, ``[*B]`` like ``h``) from the step's start ``y`` and stages ``ks``; 4th
-    order for both pairs, equal to the step's ``y_new`` at ``θ = 1``."""
+    ``[0, 1]``, ``[*B]`` like ``h``) from the step's start ``y`` and stages ``ks`` (stacked on
+    a leading axis, as :func:`embedded_step` returns them); 4th order for both pairs, equal
+    to the step's ``y_new`` at ``θ = 1``."""
     powers = [theta, theta * theta, theta * theta * theta, theta * theta * theta * theta]
     weights = [sum(c * p for c, p in zip(row, powers)) for row in tableau.dense]
 
-    def leaf(yi, *ki):
-        return yi + h * sum(w * k for w, k in zip(weights, ki))
+    def leaf(yi, ki):
+        return yi + h * sum(w * ki[i] for i, w in enumerate(weights))
 
-    return jax.tree.map(leaf, y, *ks)
+    return jax.tree.map(leaf, y, ks)
 
 
 # ----------------------------------------------------------------------------- step-size control

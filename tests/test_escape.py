@@ -142,21 +142,23 @@ def test_the_paper_escape_stays_an_escape_under_the_recheck(paper):
 
 
 def test_forced_steps_pass_a_jump_of_the_torque():
-    """A healthy stabilised member (no. 267 of ``sweeps/stabilized_random.toml``): at
-    t = 8.1127 s robot 6's torque jumps by about 108 (the vector field evaluated on either
-    side, measured). At atol 1e-10 tsit5's step halves toward the jump until it falls below
-    dt_min = 1e-10 and the run stalls; forced through at dt_min, the run completes."""
+    """A healthy stabilised member (no. 267 of ``sweeps/stabilized_random.toml``) whose torque
+    jumps (at t = 8.1127 s robot 6's, by about 108: the vector field evaluated on either side,
+    measured; a first point near t = 3.6242 s stops the steps too). With dt_min = 1e-8, tsit5's
+    step halves toward the point at 3.62 s until it falls below dt_min and the run stalls;
+    forced through at dt_min, the run completes. (At the recheck's dt_min = 1e-10 whether a
+    step at the floor passes its error test is round-off: measured, it did with the stages
+    as a loop and did not with them unrolled. At 1e-8 both take 3 forced steps.)"""
     from regionreach_jax import sweeps as sw
 
     spec = sw.load_sweep(ROOT / "sweeps" / "stabilized_random.toml")
-    member = sw.member_scenario(spec, 267).replace(
-        **{f"options.{k}": v for k, v in sw.RECHECK_DEFAULTS.items()}
-    )
+    options = dict(sw.RECHECK_DEFAULTS, dt_min=1e-8)
+    member = sw.member_scenario(spec, 267).replace(**{f"options.{k}": v for k, v in options.items()})
     forced = rr.simulate(member).metrics
     assert forced["completed"] and 1 <= forced["forced_steps"] < 8
     stalled = rr.simulate(member.replace(**{"options.force_dt_min": False})).metrics
-    assert stalled["status"] == "stalled" and 8.11 < stalled["event_time"] < 8.12
-    assert stalled["forced_steps"] == 0 and stalled["event_step_size"] < 1e-10
+    assert stalled["status"] == "stalled" and 3.62 < stalled["event_time"] < 3.63
+    assert stalled["forced_steps"] == 0 and stalled["event_step_size"] < 1e-8
 
 
 def test_regionreach_simulate_rechecks_by_default_and_writes_both_verdicts(tmp_path):

@@ -157,6 +157,14 @@ def test_step_cost_counts_the_instructions_of_the_loop_body():
     small = body_counts(lambda y: y + 1.0)
     large = body_counts(lambda y: jnp.cumsum(jnp.sort(y * 2.0)) / jnp.sum(y) + jnp.max(jnp.sin(y)))
     assert small["fusions"] >= 1 and large["instructions"] > small["instructions"]
-    for counts in (small, large):
+
+    # A short inner loop (a solver's stage loop) counts once per trip, also where XLA wraps it in a call.
+    def stage(i, z):
+        return jnp.sin(z) * i + jnp.cumsum(z)
+
+    nested = [body_counts(lambda y, n=n: 2.0 * jax.lax.fori_loop(0, n, stage, y)) for n in (2, 4, 6)]
+    per_trip = (nested[1]["instructions"] - nested[0]["instructions"]) / 2
+    assert per_trip >= 2 and nested[2]["instructions"] - nested[1]["instructions"] == 2 * per_trip
+    for counts in (small, large, *nested):
         kinds = counts["fusions"] + counts["copies"] + counts["custom_calls"] + counts["others"]
         assert counts["instructions"] == kinds
