@@ -148,6 +148,10 @@ class Params:
     mods: Modifications
 
 
+RK4_STAGES = ("loop", "unrolled")
+"""``options.rk4_stages``: how :func:`~regionreach_jax.solvers.rk4` lays out its stages."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
     """Static structure (hashable; changing it recompiles).
@@ -169,6 +173,9 @@ class Config:
         (``"tsit5"``, ``"dopri5"``); adaptive runs save every ``save_every * dt`` and start
         with the step ``dt``.
       control: the adaptive step-size controller's settings (unused by RK4).
+      rk4_stages: ``"loop"`` (RK4's stages as one ``lax.scan``: half the compile) or
+        ``"unrolled"`` (written out: about 1.3x the member-steps/s of a large ensemble);
+        see :func:`~regionreach_jax.solvers.rk4`.
     """
 
     num_robots: int
@@ -185,10 +192,13 @@ class Config:
     capacity: Capacity | None = None
     integrator: str = "rk4"
     control: StepControl = StepControl()
+    rk4_stages: str = "loop"
 
     def __post_init__(self):
         if self.integrator not in SOLVERS:
             raise ValueError(f"options.integrator: {self.integrator!r} is not one of {list(SOLVERS)}")
+        if self.rk4_stages not in RK4_STAGES:
+            raise ValueError(f"options.rk4_stages: {self.rk4_stages!r} is not one of {list(RK4_STAGES)}")
 
     @property
     def adaptive(self) -> bool:

@@ -471,7 +471,7 @@ def make_attempt(
         split, join = (lambda y: y), (lambda y, loss: (y, loss))
 
     if tableau is None:
-        solver = rk4(field, cfg.dt)
+        solver = rk4(field, cfg.dt, unrolled=cfg.rk4_stages == "unrolled")
 
         def raw_step(t, y, h, args, first_stage):
             y_new, aux = solver(t, y, args)

@@ -32,6 +32,7 @@ from .controller import (
     GAIN_LAWS,
     INTERACTIONS,
     RHO_MODES,
+    RK4_STAGES,
     Config,
     InitialConditions,
     Modifications,
@@ -309,6 +310,7 @@ def resolve(data: dict) -> dict:
         "interactions": opt.string("interactions", "auto", INTERACTIONS),
         "skin": opt.number("skin", 0.0, nonnegative=True),
         "integrator": opt.string("integrator", "rk4", tuple(SOLVERS)),
+        "rk4_stages": opt.string("rk4_stages", "loop", RK4_STAGES),
         "rtol": opt.number("rtol", StepControl.rtol, positive=True),
         "atol": opt.number("atol", StepControl.atol, positive=True),
         "dt_min": opt.number("dt_min", StepControl.dt_min, positive=True),
@@ -487,6 +489,7 @@ class Scenario:
             capacity=capacity if interactions == "neighbor-list" else None,
             integrator=d["options"]["integrator"],
             control=self.step_control(),
+            rk4_stages=d["options"]["rk4_stages"],
         )
 
     def step_control(self) -> StepControl:

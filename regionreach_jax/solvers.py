@@ -21,16 +21,32 @@ import numpy as np
 from numpy.polynomial import Polynomial
 
 
-def rk4(vector_field, dt):
+def rk4(vector_field, dt, *, unrolled: bool = False):
     """Classic fourth-order Runge-Kutta step over pytrees.
 
     Args:
       vector_field: ``f(t, y, args) -> (dy/dt, aux)`` with ``dy/dt`` shaped like ``y``.
       dt: step size.
+      unrolled: the four stages written out (four copies of the field in the program: twice
+        the compile, and about 1.3x the member-steps/s of a large ensemble on XLA:CPU, where
+        the loop's carried rates cost copies) instead of one ``lax.scan`` over them.
 
     Returns:
       ``step(t, y, args) -> (y_next, aux)``, ``aux`` from the first stage (at ``(t, y)``).
     """
+
+    def written_out(t, y, args):
+        def axpy(a, x, y):
+            return jax.tree.map(lambda xi, yi: yi + a * xi, x, y)
+
+        k1, aux = vector_field(t, y, args)
+        k2, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k1, y), args)
+        k3, _ = vector_field(t + 0.5 * dt, axpy(0.5 * dt, k2, y), args)
+        k4, _ = vector_field(t + dt, axpy(dt, k3, y), args)
+        y_next = jax.tree.map(
+            lambda yi, a, b, c, d: yi + (dt / 6.0) * (a + 2.0 * b + 2.0 * c + d), y, k1, k2, k3, k4
+        )
+        return y_next, aux
 
     def step(t, y, args):
         def stage(carry, xs):
@@ -50,7 +66,7 @@ def rk4(vector_field, dt):
         y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
         return y_next, jax.tree.map(lambda a: a[0], aux)
 
-    return step
+    return written_out if unrolled else step
 
 
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i is at t + c_i dt, from y + c_i dt k_{i-1}

@@ -280,3 +280,16 @@ def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_shor
     assert result.trajectory["tau"].shape == result.trajectory["x"].shape
     np.testing.assert_allclose(control_inputs(without), result.trajectory["tau"], rtol=1e-12, atol=1e-12)
     assert np.max(np.abs(result.trajectory["tau"])) > 1.0  # a real signal, not zeros
+
+
+def test_rk4_stages_written_out_equal_the_stage_loop_to_round_off(paper):
+    """``options.rk4_stages = "unrolled"`` (the four stages written out) and the default loop
+    over them are the same method: equal to round-off (fusions round differently)."""
+    scenario = paper.replace(t_final=0.2)
+    loop = rr.simulate(scenario)
+    unrolled = rr.simulate(scenario.replace(**{"options.rk4_stages": "unrolled"}))
+    assert unrolled.metrics["status"] == loop.metrics["status"] == "completed"
+    for name in controller.STATE_FIELDS:
+        np.testing.assert_allclose(unrolled.trajectory[name], loop.trajectory[name], rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="options.rk4_stages: 'unroll' is not one of"):
+        scenario.replace(**{"options.rk4_stages": "unroll"})
