@@ -174,7 +174,7 @@ class Config:
         with the step ``dt``.
       control: the adaptive step-size controller's settings (unused by RK4).
       rk4_stages: ``"loop"`` (RK4's stages as one ``lax.scan``: half the compile) or
-        ``"unrolled"`` (written out: about 1.3x the member-steps/s of a large ensemble);
+        ``"unrolled"`` (written out: 1.2-1.3x the member-steps/s of a large ensemble);
         see :func:`~regionreach_jax.solvers.rk4`.
     """
 

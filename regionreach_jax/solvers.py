@@ -28,7 +28,7 @@ def rk4(vector_field, dt, *, unrolled: bool = False):
       vector_field: ``f(t, y, args) -> (dy/dt, aux)`` with ``dy/dt`` shaped like ``y``.
       dt: step size.
       unrolled: the four stages written out (four copies of the field in the program: twice
-        the compile, and about 1.3x the member-steps/s of a large ensemble on XLA:CPU, where
+        the compile, and 1.2-1.3x the member-steps/s of a large ensemble on XLA:CPU, where
         the loop's carried rates cost copies) instead of one ``lax.scan`` over them.
 
     Returns:
