@@ -23,9 +23,9 @@ demo: $(STAMP)
 # A test file stays in one worker (--dist loadfile), so its module fixtures compile once.
 # Both runs and all their workers share one persistent compile cache (a fresh folder per
 # `make test`, removed at the end; REGIONREACH_COMPILE_CACHE set by you is used as it is):
-# the same programs recur across files, workers and the two runs. On this 2-vCPU VM
-# (2026-12-18), once the solver stages became a loop (half the compile): fast 12.0 min,
-# slow 9.0 min (before: 16.8 and 17.4).
+# the same programs recur across files, workers and the two runs. A clean clone on this
+# 2-vCPU VM (2026-12-18), once the solver stages became a loop (half the compile): fast
+# 15.0 min, slow 9.9 min (before: 16.8 and 17.4).
 TEST_WORKERS ?= 2
 test: $(STAMP)
 	@set -e; if [ -z "$${REGIONREACH_COMPILE_CACHE+set}" ]; then \
