@@ -46,6 +46,12 @@ HLO_PLUMBING = {"get-tuple-element", "parameter", "tuple", "constant", "bitcast"
 # Loops this short inside a step are the solver's stage loop (RK4: 4, Tsit5/DOPRI5: 6 stages);
 # their bodies run that many times per step, so they count that many times.
 INNER_TRIPS = 8
+KNOWN_TRIPS = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
+
+
+def stage_trips(hlo_text: str) -> int:
+    """Trips of the stage loop in an optimised HLO module (1: no stage loop, stages written out)."""
+    return max([n for n in map(int, KNOWN_TRIPS.findall(hlo_text)) if n <= INNER_TRIPS], default=1)
 
 
 def loop_body_counts(hlo_text: str) -> dict:
@@ -76,7 +82,7 @@ def loop_body_counts(hlo_text: str) -> dict:
                 continue
             ops.append(op.group(1))
             inner = re.search(r"body=%?([\w.\-]+)", line)
-            trips = re.search(r'"known_trip_count":\{"n":"(\d+)"\}', line)
+            trips = KNOWN_TRIPS.search(line)
             if op.group(1) == "while" and inner and trips and int(trips.group(1)) <= INNER_TRIPS:
                 ops += executed(inner.group(1)) * int(trips.group(1))
         return ops
@@ -94,7 +100,7 @@ def loop_body_counts(hlo_text: str) -> dict:
 
 
 WORKER = r"""
-import json, os, re, sys, tempfile, time
+import json, os, sys, tempfile, time
 import numpy as np
 import jax
 jax.config.update("jax_enable_x64", True)
@@ -107,7 +113,7 @@ except ImportError:
     from regionreach_jax import sweep
     ensemble = sweep
 sys.path.insert(0, sys.argv[2])
-from step_cost import INNER_TRIPS, loop_body_counts
+from step_cost import loop_body_counts, stage_trips
 
 members = int(sys.argv[1])
 rows = []
@@ -138,8 +144,7 @@ def attempt_flops(cfg, params):
     # stages' vector-field evaluations are added.
     carry = integrate.init_carry(cfg, params)
     compiled = jax.jit(integrate.make_attempt(cfg)).lower(params, carry).compile()
-    trips = [int(n) for n in re.findall(r'"known_trip_count":\{"n":"(\d+)"\}', compiled.as_text())]
-    stages = max([n for n in trips if n <= INNER_TRIPS], default=1)
+    stages = stage_trips(compiled.as_text())
     field = integrate._vector_field(cfg)
     field_fn = jax.jit(lambda y: field(0.0, y, (params, carry.neighbors)))
     field_cost = flops(field_fn.lower(carry.state).compile())
