@@ -6,8 +6,10 @@ Hessians of the circle/ellipse potential, and the closed-form collision force. I
 code with ``regionreach_jax`` so that it can serve as an oracle in the tests and as the
 baseline in ``benchmarks/single_run.py``.
 
-Supports the ``two_link`` and ``double_integrator`` robots, ``circle`` and ``ellipse``
-constraints, ``sine`` and ``static`` references and both [C2] ``rho_mode`` readings.
+Supports any dimension ``n`` (the width of ``x0``), the ``two_link`` (planar),
+``double_integrator`` and ``damped_point_mass`` robots, ``circle``/``ball``,
+``ellipse``/``ellipsoid`` and ``halfspace`` constraints, ``sine`` references in the paper's
+form or per axis, ``static`` ones, and both [C2] ``rho_mode`` readings.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ class NumpyClosedLoop:
     def __init__(self, data: dict):
         rob, gains = data["robots"], data["gains"]
         self.n = n = len(rob["x0"])
+        self.dim = len(rob["x0"][0])
         self.model = rob["model"]
         self.theta = np.broadcast_to(np.asarray(rob["theta"], float), (n, len(gains["Gamma"]))).copy()
         self.K = np.asarray(gains["K"], float)
@@ -37,24 +40,41 @@ class NumpyClosedLoop:
 
     # ---------------------------------------------------------------- region and reference
     def reference(self, t):
-        ref = self.ref
+        ref, dim = self.ref, self.dim
         off = np.asarray(ref["offset"], float)
         if ref["kind"] == "static":
-            return off, np.zeros(2)
-        s, a, om = ref["speed"], ref["amplitude"], ref["omega"]
-        return off + np.array([s * t, a * np.sin(om * t)]), np.array([s, a * om * np.cos(om * t)])
+            return off, np.zeros(dim)
+
+        def per_axis(key, axis):  # a number: the paper's form on one axis (speed 0, sine 1)
+            value = ref[key]
+            if isinstance(value, list):
+                return np.asarray(value, float)
+            if axis is None:
+                return np.full(dim, float(value))
+            return np.where(np.arange(dim) == min(axis, dim - 1), float(value), 0.0)
+
+        s, a = per_axis("speed", 0), per_axis("amplitude", 1)
+        om, ph = per_axis("omega", None), per_axis("phase", None)
+        return off + s * t + a * np.sin(om * t + ph), s + a * om * np.cos(om * t + ph)
 
     def potential_grad_hess(self, x, z):
-        """Gradient [N, 2] and Hessian [N, 2, 2] of P(x_i; z_i), by hand."""
+        """Gradient [N, n] and Hessian [N, n, n] of P(x_i; z_i), by hand."""
+        dim = self.dim
         grad = np.zeros_like(x)
-        hess = np.zeros(x.shape + (2,))
+        hess = np.zeros(x.shape + (dim,))
         for l_k, c in zip(self.l, self.constraints):
-            d = x - z - np.asarray(c["offset"], float)
-            if c["shape"] == "circle":
+            if c["shape"] == "halfspace":
+                unit = np.asarray(c["normal"], float) / np.linalg.norm(c["normal"])
+                f = (x - z) @ unit - c["offset"]
+                df = np.broadcast_to(unit, x.shape)
+                d2f = np.zeros(hess.shape)
+            elif c["shape"] in ("circle", "ball"):
+                d = x - z - np.asarray(c["offset"], float)
                 f = np.sum(d**2, axis=1) - c["radius"] ** 2
                 df = 2 * d
-                d2f = np.broadcast_to(2 * np.eye(2), hess.shape)
+                d2f = np.broadcast_to(2 * np.eye(dim), hess.shape)
             else:
+                d = x - z - np.asarray(c["offset"], float)
                 axes = np.asarray(c["axes"], float)
                 f = np.sum((d / axes) ** 2, axis=1) - 1
                 df = 2 * d / axes**2
@@ -66,10 +86,17 @@ class NumpyClosedLoop:
         return grad, hess
 
     # ---------------------------------------------------------------- robot
-    def mass_coriolis(self, theta, x, v):
+    def dynamics(self, theta, x, v):
+        """``M, C, D`` ``[N, n, n]`` and ``g`` ``[N, n]``."""
+        n, dim = self.n, self.dim
+        zero = np.zeros((n, dim, dim))
         if self.model == "double_integrator":
-            m = theta[:, 0]
-            return m[:, None, None] * np.eye(2), np.zeros((self.n, 2, 2))
+            return theta[:, 0, None, None] * np.eye(dim), zero, zero, np.zeros((n, dim))
+        if self.model == "damped_point_mass":
+            m, d = theta[:, 0], theta[:, 1]
+            g = np.zeros((n, dim))
+            g[:, -1] = 9.81 * m
+            return m[:, None, None] * np.eye(dim), zero, d[:, None, None] * np.eye(dim), g
         a1, a2, a3, a4 = theta.T
         c, s = np.cos(x[:, 1]), np.sin(x[:, 1])
         M = np.empty((self.n, 2, 2))
@@ -81,12 +108,16 @@ class NumpyClosedLoop:
         C[:, 0, 0] = -b * v[:, 1]
         C[:, 0, 1] = -b * (v[:, 0] + v[:, 1])
         C[:, 1, 0] = b * v[:, 0]
-        return M, C
+        return M, C, zero, np.zeros((n, 2))
 
     def regressor(self, x, v, a, y):
-        """Hand-derived Y(x, v, a, y) with M a + C y = Y θ, [N, 2, P]."""
+        """Hand-derived Y(x, v, a, y) with M a + C y + D y + g = Y θ, [N, n, P]."""
         if self.model == "double_integrator":
             return a[:, :, None]
+        if self.model == "damped_point_mass":  # θ = (m, d): m (a + g0 e_n) + d y
+            lifted = a.copy()
+            lifted[:, -1] += 9.81
+            return np.stack([lifted, y], axis=-1)
         c, s = np.cos(x[:, 1]), np.sin(x[:, 1])
         q = -v[:, 1] * y[:, 0] - (v[:, 0] + v[:, 1]) * y[:, 1]  # row 1 of C y / b
         p = v[:, 0] * y[:, 0]  # row 2 of C y / b
@@ -138,8 +169,8 @@ class NumpyClosedLoop:
         Y = self.regressor(x, v, a_r, v_r)
         tau = np.einsum("nij,nj->ni", Y, th) - self.K * s - e - dxi - dom
         th_dot = -self.Gamma * np.einsum("nij,ni->nj", Y, s)
-        M, C = self.mass_coriolis(self.theta, x, v)
-        v_dot = np.linalg.solve(M, (tau - np.einsum("nij,nj->ni", C, v))[..., None])[..., 0]
+        M, C, D, g = self.dynamics(self.theta, x, v)
+        v_dot = np.linalg.solve(M, (tau - np.einsum("nij,nj->ni", C + D, v) - g)[..., None])[..., 0]
         return {
             "x": v,
             "v": v_dot,
@@ -159,8 +190,8 @@ class NumpyClosedLoop:
             "x": np.asarray(rob["x0"], float),
             "v": np.asarray(rob["v0"], float),
             "theta_hat": full(rob["theta_hat0"], len(gains["Gamma"])),
-            "z": full(est["z0"], 2),
-            "w": full(est["w0"], 2),
+            "z": full(est["z0"], self.dim),
+            "w": full(est["w0"], self.dim),
             "alpha": np.full(n, gains["alpha0"], float),
             "beta": np.full(n, gains["beta0"], float),
             "I": np.zeros(n),

@@ -8,6 +8,7 @@ Public API (the CLI calls the same functions)::
     rows = rr.sweep(rr.load_sweep("sweeps/paper_K_l.toml"), "out/K_l")   # regionreach sweep
     tuned = rr.tune(rr.load_tune("sweeps/tune_paper.toml"), "out/tune")  # regionreach tune
     rr.animate("out/paper")                                 # regionreach animate
+    rr.define_model("arm3", dim=3, num_params=..., ...)     # a user's robot, by name
 
 The modules hold one job each: ``scenario`` (scenario files, presets), ``simulation``
 (one run), ``sweeps`` (sweep files, members, rows), ``ensemble`` (the batched engine),
@@ -22,6 +23,7 @@ from .graph import Graph, lambda_min, make_graph
 from .integrate import STATUS_NAMES, Carry, Monitors, init_carry, rk4, rollout
 from .metrics import status_names, summarize
 from .population import TuneResult, tune
+from .robots import RobotModel, define_model
 from .scenario import Scenario, load_scenario, preset, resolve
 from .simulation import Result, fig1_claims, simulate, theorem_condition
 from .sweeps import load_sweep, parse_sweep, sweep
@@ -46,11 +48,13 @@ __all__ = [
     "Monitors",
     "Params",
     "Result",
+    "RobotModel",
     "Scenario",
     "TuneResult",
     "State",
     "animate",
     "closed_loop",
+    "define_model",
     "fig1_claims",
     "init_carry",
     "initial_state",

@@ -42,8 +42,8 @@ def _load(args):
     for name in ("num_robots", "seed"):
         value = getattr(args, name, None)
         if value is not None:
-            if args.preset != "swarm":
-                raise ValueError(f"--{name.replace('_', '-')} is an option of --preset swarm")
+            if args.preset not in ("swarm", "swarm3d"):
+                raise ValueError(f"--{name.replace('_', '-')} is an option of --preset swarm or swarm3d")
             options[name] = value
     scenario = load_scenario(args.file) if args.file else preset(args.preset or "paper", **options)
     overrides = {}
@@ -278,9 +278,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--integrator", choices=["rk4", "tsit5", "dopri5"], help="override options.integrator (default rk4)"
     )
     sim.add_argument("--rtol", type=float, help="override options.rtol (adaptive integrators)")
-    sim.add_argument("--num-robots", type=int, help="--preset swarm: number of robots")
+    sim.add_argument("--num-robots", type=int, help="--preset swarm/swarm3d: number of robots")
     sim.add_argument(
-        "--seed", type=int, help="--preset swarm: seed of the lattice jitter and the pinned robots"
+        "--seed", type=int, help="--preset swarm/swarm3d: seed of the lattice jitter and the pinned robots"
     )
     sim.add_argument(
         "--interactions",

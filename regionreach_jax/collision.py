@@ -11,7 +11,7 @@ through ``s = d^2``, so the force is ``2 V'(s) (x_i - x_j)``: no square root, fi
 gradients even where two robots coincide.
 
 This module holds the all-pairs lift (``O(N^2)``, right for small swarms). Positions are
-``[N, 2, *B]``; trailing ``*B`` axes are ensemble members (see ``ensemble.py``).
+``[N, n, *B]``; trailing ``*B`` axes are ensemble members (see ``ensemble.py``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def pair_potential(s, r, R) -> jax.Array:
 
 
 def pair_force(diff, r, R) -> jax.Array:
-    """``Δω^ij = ∂V_ij/∂x_i`` for one pair, ``diff = x_i - x_j`` (``[2, *B]``)."""
+    """``Δω^ij = ∂V_ij/∂x_i`` for one pair, ``diff = x_i - x_j`` (``[n, *B]``)."""
     s = jnp.sum(diff**2, axis=0)
     return 2.0 * _potential_slope(s, r, R) * diff
 
@@ -48,7 +48,7 @@ def _potential_slope(s, r, R):
 
 
 def pairwise_differences(x) -> jax.Array:
-    """``[N, N, 2, *B]`` array of ``x_i - x_j``."""
+    """``[N, N, n, *B]`` array of ``x_i - x_j``."""
     return x[:, None] - x[None, :]
 
 
@@ -68,7 +68,7 @@ def _cyclic_pairs(num_robots: int):
 
 
 def _cyclic_differences(x):
-    """``x_i - x_{(i + k) mod N}``, ``[K, N, 2, *B]``, with :func:`_cyclic_pairs`' ``back`` and ``once``."""
+    """``x_i - x_{(i + k) mod N}``, ``[K, N, n, *B]``, with :func:`_cyclic_pairs`' ``back`` and ``once``."""
     partner, back, once = _cyclic_pairs(x.shape[0])
     return x[None] - x[partner], back, once
 
@@ -80,7 +80,7 @@ def _from_partners(values, back):
 
 
 def all_pairs_forces(x, r, R) -> jax.Array:
-    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, 2, *B]``.
+    """``Δω_i = Σ_{j≠i} Δω^ij`` for every robot, ``[N, n, *B]``.
 
     Each unordered pair is evaluated once (``N(N-1)/2`` pairs, :func:`_cyclic_pairs`) and
     gives ``+Δω^ij`` to ``i`` and ``Δω^ji = -Δω^ij`` to ``j`` (exact: ``s`` is the same
@@ -119,7 +119,7 @@ def closest_pairs(x, threshold2):
 
 
 def neighbor_forces(x, neighbors, r, R) -> jax.Array:
-    """``Δω_i`` summed over the neighbour slots, ``[N, 2]`` (exact while the list is valid:
+    """``Δω_i`` summed over the neighbour slots, ``[N, n]`` (exact while the list is valid:
     every pair within ``R`` is in it)."""
     from .neighbors import neighbor_differences
 

@@ -71,14 +71,14 @@ class Modifications:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class State:
-    """What evolves: 15 numbers per robot for the two-link model (``p = 2``, ``dim θ = 4``).
+    """What evolves: ``4 n + P + 3`` numbers per robot (15 for the planar two-link arm).
 
     Shapes are for one run; an ensemble laid out member-minor adds trailing axes ``*B``.
 
     Attributes:
-      x: ``[N, 2]`` positions.            v: ``[N, 2]`` velocities ``ẋ_i``.
+      x: ``[N, n]`` positions.            v: ``[N, n]`` velocities ``ẋ_i``.
       theta_hat: ``[N, P]`` estimates ``θ̂_i``.
-      z: ``[N, 2]`` region estimates ``x̂_0^i``.   w: ``[N, 2]`` estimates of ``ẋ_0``.
+      z: ``[N, n]`` region estimates ``x̂_0^i``.   w: ``[N, n]`` estimates of ``ẋ_0``.
       alpha, beta: ``[N]`` adaptive gains.       I: ``[N]`` the integral inside ``ρ_i``.
     """
 
@@ -101,7 +101,7 @@ class InitialConditions:
     """Initial values; ``α_i(0) = alpha0``, ``β_i(0) = beta0``, ``I_i(0) = 0`` come from gains.
 
     Attributes:
-      x0, v0, z0, w0: ``[N, 2]``.   theta_hat0: ``[N, P]``.
+      x0, v0, z0, w0: ``[N, n]``.   theta_hat0: ``[N, P]``.
     """
 
     x0: jax.Array
@@ -121,7 +121,7 @@ class Params:
 
     Attributes:
       theta: ``[N, P]`` true robot parameters ``θ_i``.
-      K: ``[2]`` diagonal of ``K_i``.      Gamma: ``[P]`` diagonal of ``Γ_i``.
+      K: ``[n]`` diagonal of ``K_i``.      Gamma: ``[P]`` diagonal of ``Γ_i``.
       gamma, eta: ``[]``.                   alpha0, beta0: ``[]`` initial adaptive gains.
       r, R: ``[]`` avoidance and sensing radii.
       region: constraint sizes, offsets and ``l_k``.   reference: ``x_0(t)`` parameters.
@@ -158,7 +158,9 @@ class Config:
 
     Attributes:
       num_robots: N.
-      robot_model: ``"two_link"`` or ``"double_integrator"``.
+      robot_model: a name of ``robots.MODELS`` (``"two_link"``, ``"double_integrator"``,
+        ``"damped_point_mass"``, a user's) or ``"package.module:attribute"``.
+      dim: ``n``, the robots' configuration dimension (positions ``[N, n]``).
       shapes: region constraint shapes, one per ``l_k``.
       reference: ``"sine"`` or ``"static"``.
       rho_mode: [C2] ``"neighbors"`` (paper) or ``"with_region"``.
@@ -180,6 +182,7 @@ class Config:
 
     num_robots: int
     robot_model: str = "two_link"
+    dim: int = 2
     shapes: tuple[str, ...] = ("circle",)
     reference: str = "sine"
     rho_mode: str = "neighbors"
@@ -210,16 +213,16 @@ class Config:
 
     @property
     def model(self) -> robots.RobotModel:
-        return robots.get_model(self.robot_model)
+        return robots.get_model(self.robot_model, self.dim)
 
 
 class Aux(NamedTuple):
     """By-products of one vector-field evaluation, for monitors and metrics.
 
     Attributes:
-      tau: ``[N, 2]`` control inputs.   rho: ``[N]`` adaptive weights ``ρ_i``.
-      v_r, a_r: ``[N, 2]`` reference velocity and acceleration (eqs. 10-11).
-      d_omega: ``[N, 2]`` collision terms ``Δω_i``.
+      tau: ``[N, n]`` control inputs.   rho: ``[N]`` adaptive weights ``ρ_i``.
+      v_r, a_r: ``[N, n]`` reference velocity and acceleration (eqs. 10-11).
+      d_omega: ``[N, n]`` collision terms ``Δω_i``.
     """
 
     tau: jax.Array
@@ -258,7 +261,7 @@ def _dot(a, b):
 
 
 def _col(a):
-    """A per-robot scalar ``[N, *B]`` as a column ``[N, 1, *B]`` against ``[N, 2, *B]`` vectors."""
+    """A per-robot scalar ``[N, *B]`` as a column ``[N, 1, *B]`` against ``[N, n, *B]`` vectors."""
     return jnp.expand_dims(a, 1)
 
 
@@ -286,7 +289,7 @@ def _gain_law(cfg: Config, mods: Modifications, gain, gain0, rate):
 def closed_loop(cfg: Config):
     """The closed-loop vector field for a configuration.
 
-    Every array is robot-major (``[N, 2, *B]``, ``[N, *B]``) and every parameter may carry
+    Every array is robot-major (``[N, n, *B]``, ``[N, *B]``) and every parameter may carry
     trailing ensemble axes ``*B``: the same function steps one run or a whole batch of
     members laid out member-minor (vectorised along the members; see ``ensemble.py``).
 
@@ -316,7 +319,7 @@ def closed_loop(cfg: Config):
         mods = params.mods
         # Controller margins (metrics always use the true region, r and R).
         repulsion = jnp.where(mods.repulsion_range > 0, mods.repulsion_range, params.R)
-        aimed = dataclasses.replace(params.region, size=params.region.size - mods.region_margin)
+        aimed = regions.shrunk(cfg.shapes, params.region, mods.region_margin)
         d_omega = collision.forces(state.x, params.r, repulsion, neighbors)
         d_xi, d_xi_rate = regions.attraction(cfg.shapes, aimed, state.x, state.z, state.v, state.w)
 

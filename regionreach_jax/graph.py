@@ -56,7 +56,7 @@ def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - ot
 
     Args:
       graph: the communication graph.
-      values: ``[N, 2, *B]`` or ``[N, *B]`` per-robot quantity ``q`` (``*B``: members).
+      values: ``[N, n, *B]`` or ``[N, *B]`` per-robot quantity ``q`` (``*B``: members).
       fn: pairwise term; the default gives the Laplacian action ``Σ_j a_ij (q_i - q_j)``.
 
     Returns:
@@ -111,7 +111,7 @@ def _as_edges(i, j, weight) -> np.ndarray:
 
 
 def knn_edges(positions, k: int, weight: float = 1.0) -> np.ndarray:
-    """Each robot joined to its ``k`` nearest robots at ``positions [N, 2]``, symmetrised (an
+    """Each robot joined to its ``k`` nearest robots at ``positions [N, n]``, symmetrised (an
     edge if either end picks the other); ``O(N log N)`` with a k-d tree."""
     from scipy.spatial import cKDTree
 
@@ -128,7 +128,7 @@ def knn_edges(positions, k: int, weight: float = 1.0) -> np.ndarray:
 
 
 def geometric_edges(positions, radius: float, weight: float = 1.0) -> np.ndarray:
-    """Every pair of robots closer than ``radius`` at ``positions [N, 2]`` (random geometric
+    """Every pair of robots closer than ``radius`` at ``positions [N, n]`` (random geometric
     graph); ``O(N log N + E)`` with a k-d tree."""
     from scipy.spatial import cKDTree
 

@@ -42,14 +42,21 @@ DIRECT: dict[str, tuple[tuple[str, ...], str | None]] = {
     "region.reference.speed": (("reference", "speed"), None),
     "region.reference.amplitude": (("reference", "amplitude"), None),
     "region.reference.omega": (("reference", "omega"), None),
+    "region.reference.phase": (("reference", "phase"), None),
     "options.divergence_threshold": (("divergence_threshold",), "positive"),
 } | {
     f"modifications.{name}": (("mods", name), "nonnegative" if name in _NONNEGATIVE_MODS else "positive")
     for name in MODIFICATION_NUMBERS
 }
 """Dotted scenario key -> (path of the ``Params`` leaf it sets, its sign rule). A key may
-index a vector entry (``gains.K[0]``); ``region.radius`` (a single circle) sets both entries
-of the region's size."""
+index a vector entry (``gains.K[0]``); ``region.radius`` (a single ball) sets every entry
+of the region's size; a reference number given as a number in the base (the paper's form, see
+``scenario.reference_axes``) sets the axis it moves (``speed``: 0, ``amplitude``: 1) or every
+axis (``omega``, ``phase``)."""
+
+_VECTOR_KEYS = ("gains.K", "gains.Gamma", "gains.l") + tuple(
+    f"region.reference.{name}" for name in ("speed", "amplitude", "omega", "phase")
+)
 
 _INDEXED = re.compile(r"^(?P<key>[\w.]+)\[(?P<index>-?\d+)\]$")
 
@@ -60,12 +67,21 @@ def _leaf_path(base: Scenario, key: str):
     name, index = (match["key"], int(match["index"])) if match else (key, None)
     if name == "region.radius" and index is None:
         region = base.data["region"]
-        if "constraints" in region or region["shape"] != "circle":
+        if "constraints" in region or region["shape"] not in ("circle", "ball"):
             return None
         return ("region", "size"), "radius", "positive"
-    if name not in DIRECT or (index is not None and name not in ("gains.K", "gains.Gamma", "gains.l")):
+    if name not in DIRECT or (index is not None and name not in _VECTOR_KEYS):
         return None
     path, rule = DIRECT[name]
+    if name.startswith("region.reference."):
+        given = base.data["region"]["reference"][name.rsplit(".", 1)[1]]
+        if isinstance(given, list):
+            return path, index, rule
+        if index is not None:
+            return None
+        if path[1] in ("speed", "amplitude"):
+            return path, 0 if path[1] == "speed" or base.dim == 1 else 1, rule
+        return path, "every", rule
     return path, index, rule
 
 
@@ -96,7 +112,7 @@ def _column_message(key: str, values: np.ndarray, rule: str | None, members) -> 
 
 
 def _min_separation(x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per member ``[B]``: the smallest pairwise distance of ``x0 [B, N, 2]`` and its pair."""
+    """Per member ``[B]``: the smallest pairwise distance of ``x0 [B, N, n]`` and its pair."""
     n = x0.shape[1]
     d = np.linalg.norm(x0[:, :, None] - x0[:, None], axis=-1) + np.diag(np.full(n, np.inf))
     flat = d.reshape(len(x0), -1).argmin(axis=1)
@@ -108,9 +124,12 @@ def _joint_checks(base: Scenario, leaves: dict, members, x0: np.ndarray | None, 
     (the messages of :func:`~regionreach_jax.scenario.resolve`, naming the member)."""
     r, R = leaves[("r",)], leaves[("R",)]
     mods = {name: leaves[("mods", name)] for name in MODIFICATION_NUMBERS}
-    size = leaves[("region", "size")]  # [K, 2, B]
+    size = leaves[("region", "size")]  # [K, n, B]
     shapes = [c["shape"] for c in base.data["region"].get("constraints", [base.data["region"]])]
-    sizes = [size[k, 0] if shape == "circle" else size[k].min(axis=0) for k, shape in enumerate(shapes)]
+    sizes = [
+        np.full(size.shape[-1], np.inf) if shape == "halfspace" else size[k].min(axis=0)
+        for k, shape in enumerate(shapes)
+    ]
     smallest = np.min(np.stack(sizes), axis=0)
     r_c, margin = mods["repulsion_range"], mods["region_margin"]
     checks = [
@@ -145,7 +164,9 @@ def _joint_checks(base: Scenario, leaves: dict, members, x0: np.ndarray | None, 
         ),
     ]
     if x0 is None and "collision.r" in swept:
-        x0 = np.broadcast_to(np.asarray(base.data["robots"]["x0"], float), (len(r), base.num_robots, 2))
+        x0 = np.broadcast_to(
+            np.asarray(base.data["robots"]["x0"], float), (len(r), base.num_robots, base.dim)
+        )
     if x0 is not None and x0.shape[1] >= 2:
         gap, first, second = _min_separation(np.asarray(x0, float))
 
@@ -178,7 +199,7 @@ def build(
       base: the scenario the members vary.
       columns: dotted key -> B values (numbers, or equal-length lists for vector keys).
       dtype: float dtype of the result.
-      x0, v0: ``[B, N, 2]`` initial positions and velocities per member (``None``: the base's).
+      x0, v0: ``[B, N, n]`` initial positions and velocities per member (``None``: the base's).
       members: the member indices named in errors (default ``0..B-1``).
 
     Returns:
@@ -217,6 +238,8 @@ def build(
         target = leaves[path]
         if index == "radius":
             target[:, :, :] = values[None, None, :]
+        elif index == "every":
+            target[...] = values
         elif index is not None:
             if not -target.shape[0] <= index < target.shape[0]:
                 raise ValueError(f"{key}: index {index} is out of range for {target.shape[0]} entries")

@@ -17,14 +17,23 @@ _MAX_PATHS = 40  # beyond this, a sample of paths over a density of final positi
 _MAX_DISTANCE_PAIRS = 5000  # beyond this, distances among a sample of _MAX_PATHS robots
 
 
+def _semi_axes(constraint):
+    """A bounded constraint's semi-axes, or ``None`` for a half-space (unbounded)."""
+    if constraint["shape"] == "halfspace":
+        return None
+    if constraint["shape"] in ("circle", "ball"):
+        return None if "radius" not in constraint else [constraint["radius"]] * 3
+    return constraint["axes"]
+
+
 def _region_outline(constraint, center, num=200):
+    """``(x, y)`` of a planar constraint's boundary, or ``None`` for a half-space."""
+    axes = _semi_axes(constraint)
+    if axes is None:
+        return None
     phi = np.linspace(0, 2 * np.pi, num)
-    if constraint["shape"] == "circle":
-        a = b = constraint["radius"]
-    else:
-        a, b = constraint["axes"]
     c = np.asarray(center) + np.asarray(constraint["offset"])
-    return c[0] + a * np.cos(phi), c[1] + b * np.sin(phi)
+    return c[0] + axes[0] * np.cos(phi), c[1] + axes[1] * np.sin(phi)
 
 
 def _pairwise_distances(x):
@@ -70,50 +79,9 @@ def _mark_event(ax, result):
         ax.axvline(m["event_time"], color="crimson", ls=":", lw=1.2)
 
 
-def fig1(result, path=None, title=None):
-    """(a) paths with the region at several times, (b) pairwise distances (log) with r and R,
-    (c) x and (d) y velocities with the region's velocity. A stopped run ends at its event."""
-    data = result.scenario.data
-    traj = result.trajectory
-    t, x, v = traj["t"], traj["x"], traj["v"]
+def _distances_panel(ax, t, x, r, R, result):
+    """Pairwise distances (log) with ``r`` and ``R``; percentiles or nearest neighbours for many robots."""
     n = x.shape[1]
-    r, R = data["collision"]["r"], data["collision"]["R"]
-    constraints = data["region"].get("constraints", [data["region"]])
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9), gridspec_kw=_GRID)
-    ax = axes[0, 0]
-    paths = np.arange(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
-    colors = _default_colors(n)[paths]
-    if n > _MAX_PATHS:
-        ax.hexbin(x[-1, :, 0], x[-1, :, 1], gridsize=60, cmap="Greys", mincnt=1)
-    _lines(ax, x[:, paths, 0], x[:, paths, 1], colors=colors, lw=1)
-    ax.scatter(x[0, paths, 0], x[0, paths, 1], color=colors, s=16, marker="o")
-    ax.scatter(
-        x[-1, paths, 0],
-        x[-1, paths, 1],
-        color=colors,
-        s=36,
-        marker="s" if result.metrics["completed"] else "x",
-    )
-    centers, _ = reference_along(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
-    outlines = [_region_outline(con, c) for c in centers for con in constraints]
-    styles = ["--" if k < len(centers) - 1 else "-" for k in range(len(centers)) for _ in constraints]
-    _lines(
-        ax,
-        np.stack([o[0] for o in outlines], 1),
-        np.stack([o[1] for o in outlines], 1),
-        "0.4",
-        1,
-        linestyles=styles,
-    )
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.set_title("(a) robot paths and the region at 5 times")
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    if n <= 10:
-        handles = [Line2D([], [], color=colors[k], lw=1) for k in range(len(paths))]
-        ax.legend(handles, [f"robot {i}" for i in paths], fontsize=7, loc="best")
-
-    ax = axes[0, 1]
     if n * (n - 1) // 2 <= _MAX_DISTANCE_PAIRS:
         d = _pairwise_distances(x)
         if d.shape[1] <= _MAX_PAIRS:
@@ -146,32 +114,170 @@ def fig1(result, path=None, title=None):
     ax.set_xlabel("t [s]")
     _mark_event(ax, result)
 
-    _, vel = reference_along(result.scenario, t)
-    for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
-        _lines(ax, t, v[:, paths, dim], colors=colors)
-        ax.plot(t, vel[:, dim], color="k", lw=2, ls="--", label="region velocity")
-        ax.set_title(label)
-        ax.set_xlabel("t [s]")
-        ax.legend(fontsize=8)
-        _mark_event(ax, result)
-        lim = max(5.0, 2 * np.max(np.abs(vel[:, dim])))
-        if np.max(np.abs(v[:, :, dim])) > lim:  # a runaway: keep the readable range, say so
-            ax.set_ylim(-lim, lim)
-            ax.text(
-                0.02,
-                0.95,
-                f"clipped (max |v| = {np.max(np.abs(v[:, :, dim])):.3g})",
-                transform=ax.transAxes,
-                fontsize=8,
-                va="top",
-            )
+
+def _velocity_panel(ax, t, v, vel, dim, paths, colors, result, label):
+    """Component ``dim`` of every shown robot's velocity against the region's."""
+    _lines(ax, t, v[:, paths, dim], colors=colors)
+    ax.plot(t, vel[:, dim], color="k", lw=2, ls="--", label="region velocity")
+    ax.set_title(label)
+    ax.set_xlabel("t [s]")
+    ax.legend(fontsize=8)
+    _mark_event(ax, result)
+    lim = max(5.0, 2 * np.max(np.abs(vel[:, dim])))
+    if np.max(np.abs(v[:, :, dim])) > lim:  # a runaway: keep the readable range, say so
+        ax.set_ylim(-lim, lim)
+        ax.text(
+            0.02,
+            0.95,
+            f"clipped (max |v| = {np.max(np.abs(v[:, :, dim])):.3g})",
+            transform=ax.transAxes,
+            fontsize=8,
+            va="top",
+        )
+
+
+def _heading(result, title):
     event = result.event
-    heading = title or f"{result.scenario.name}: " + (
+    return title or f"{result.scenario.name}: " + (
         "completed"
         if event is None
         else f"{result.metrics['status']} at t = {result.metrics['event_time']:.3f} s"
     )
-    fig.suptitle(heading)
+
+
+_AXIS_NAMES = "xyzuvw"
+
+
+def _axis_name(k: int) -> str:
+    return _AXIS_NAMES[k] if k < len(_AXIS_NAMES) else f"x{k + 1}"
+
+
+def _fig1_any_dimension(result, path, title):
+    """Fig. 1 for ``n != 2``: (a) the paths (3-D: an ``mplot3d`` panel with the region's
+    centre path and its final ball or ellipsoid; 1-D: position against time; more: the first
+    three axes), (b) distances, then one velocity panel per component (at most 6)."""
+    from matplotlib.gridspec import GridSpec
+
+    data = result.scenario.data
+    traj = result.trajectory
+    t, x, v = traj["t"], traj["x"], traj["v"]
+    n, dim = x.shape[1], x.shape[2]
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    constraints = data["region"].get("constraints", [data["region"]])
+    paths = np.arange(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    colors = _default_colors(n)[paths]
+    shown = min(dim, 6)
+    fig = plt.figure(figsize=(13, 9))
+    grid = GridSpec(2, 6 * shown, figure=fig, **_GRID)
+    half = 3 * shown
+    centers, vel = reference_along(result.scenario, t)
+    if dim == 1:
+        ax = fig.add_subplot(grid[0, :half])
+        _lines(ax, t, x[:, paths, 0], colors=colors)
+        ax.plot(t, centers[:, 0], color="k", lw=2, ls="--", label="region reference")
+        ax.set_xlabel("t [s]")
+        ax.set_ylabel("x")
+        ax.legend(fontsize=8)
+    else:
+        ax = fig.add_subplot(grid[0, :half], projection="3d")
+        for k, robot in enumerate(paths):
+            ax.plot(*(x[:, robot, c] for c in range(3)), color=colors[k], lw=0.9)
+        ax.scatter(*(x[0, paths, c] for c in range(3)), color=colors, s=10, marker="o")
+        ax.scatter(
+            *(x[-1, paths, c] for c in range(3)),
+            color=colors,
+            s=24,
+            marker="s" if result.metrics["completed"] else "x",
+        )
+        ax.plot(*(centers[:, c] for c in range(3)), color="k", lw=1.5, ls="--", label="region reference")
+        u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 24), np.linspace(0, np.pi, 12))
+        for con in constraints:
+            axes = _semi_axes(con)
+            if axes is None:
+                continue
+            c = centers[-1, :3] + np.asarray(con["offset"])[:3]
+            ax.plot_wireframe(
+                c[0] + axes[0] * np.cos(u) * np.sin(w),
+                c[1] + axes[1] * np.sin(u) * np.sin(w),
+                c[2] + axes[2] * np.cos(w),
+                color="0.5",
+                lw=0.4,
+            )
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        ax.legend(fontsize=8, loc="upper left")
+        try:
+            ax.set_box_aspect((1, 1, 1))
+        except AttributeError:  # pragma: no cover - matplotlib < 3.3
+            pass
+    ax.set_title("(a) robot paths" + (" (axes x, y, z of the first three)" if dim > 3 else ""))
+    _distances_panel(fig.add_subplot(grid[0, half:]), t, x, r, R, result)
+    width = 6
+    for k in range(shown):
+        ax = fig.add_subplot(grid[1, k * width : (k + 1) * width])
+        label = f"({chr(ord('c') + k)}) {_axis_name(k)} velocities"
+        _velocity_panel(ax, t, v, vel, k, paths, colors, result, label)
+    fig.suptitle(_heading(result, title))
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
+def fig1(result, path=None, title=None):
+    """(a) paths with the region at several times, (b) pairwise distances (log) with r and R,
+    (c) x and (d) y velocities with the region's velocity. A stopped run ends at its event.
+    Other dimensions than 2: a 3-D paths panel and one velocity panel per component."""
+    if result.trajectory["x"].shape[2] != 2:
+        return _fig1_any_dimension(result, path, title)
+    data = result.scenario.data
+    traj = result.trajectory
+    t, x, v = traj["t"], traj["x"], traj["v"]
+    n = x.shape[1]
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    constraints = data["region"].get("constraints", [data["region"]])
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9), gridspec_kw=_GRID)
+    ax = axes[0, 0]
+    paths = np.arange(n) if n <= _MAX_PATHS else np.linspace(0, n - 1, _MAX_PATHS).astype(int)
+    colors = _default_colors(n)[paths]
+    if n > _MAX_PATHS:
+        ax.hexbin(x[-1, :, 0], x[-1, :, 1], gridsize=60, cmap="Greys", mincnt=1)
+    _lines(ax, x[:, paths, 0], x[:, paths, 1], colors=colors, lw=1)
+    ax.scatter(x[0, paths, 0], x[0, paths, 1], color=colors, s=16, marker="o")
+    ax.scatter(
+        x[-1, paths, 0],
+        x[-1, paths, 1],
+        color=colors,
+        s=36,
+        marker="s" if result.metrics["completed"] else "x",
+    )
+    centers, _ = reference_along(result.scenario, np.linspace(t[0], t[-1], 5).astype(t.dtype))
+    outlines = [(k, _region_outline(con, c)) for k, c in enumerate(centers) for con in constraints]
+    styles = ["--" if k < len(centers) - 1 else "-" for k, o in outlines if o is not None]
+    outlines = [o for _, o in outlines if o is not None]
+    if outlines:
+        _lines(
+            ax,
+            np.stack([o[0] for o in outlines], 1),
+            np.stack([o[1] for o in outlines], 1),
+            "0.4",
+            1,
+            linestyles=styles,
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_title("(a) robot paths and the region at 5 times")
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    if n <= 10:
+        handles = [Line2D([], [], color=colors[k], lw=1) for k in range(len(paths))]
+        ax.legend(handles, [f"robot {i}" for i in paths], fontsize=7, loc="best")
+
+    _distances_panel(axes[0, 1], t, x, r, R, result)
+    _, vel = reference_along(result.scenario, t)
+    for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
+        _velocity_panel(ax, t, v, vel, dim, paths, colors, result, label)
+    fig.suptitle(_heading(result, title))
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)

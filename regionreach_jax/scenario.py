@@ -150,22 +150,67 @@ def _number(value, key, *, positive=False, nonnegative=False, integer=False):
     return int(value) if integer else float(value)
 
 
-def _resolve_constraint(table: _Table) -> dict:
+def _resolve_constraint(table: _Table, dim: int) -> dict:
     shape = table.string("shape", "circle", regions.SHAPES)
     out = {"shape": shape}
-    if shape == "circle":
+    takes = {
+        "circle": "radius",
+        "ball": "radius",
+        "ellipse": "axes",
+        "ellipsoid": "axes",
+        "halfspace": "normal",
+    }
+    article = "an" if shape[0] in "aeiou" else "a"
+    for key in ("radius", "axes", "normal"):
+        if key != takes[shape] and table.has(key):
+            raise ValueError(f"{table.key(key)}: {article} {shape} takes {takes[shape]}, not {key}")
+    if shape in regions.ROUND:
         out["radius"] = table.number("radius", 1.0, positive=True)
-        if table.has("axes"):
-            raise ValueError(f"{table.key('axes')}: a circle takes radius, not axes")
+    elif not table.has(takes[shape]):
+        example = ", ".join(f"a{c + 1}" for c in range(dim))
+        raise ValueError(f"{table.key(takes[shape])}: {article} {shape} needs {takes[shape]} = [{example}]")
+    elif shape in regions.ELLIPTIC:
+        out["axes"] = table.array("axes", None, [(dim,)], positive=True)
     else:
-        if not table.has("axes"):
-            raise ValueError(f"{table.key('axes')}: an ellipse needs axes = [A, B]")
-        if table.has("radius"):
-            raise ValueError(f"{table.key('radius')}: an ellipse takes axes, not radius")
-        out["axes"] = table.array("axes", None, [(2,)], positive=True)
-    out["offset"] = table.array("offset", [0.0, 0.0], [(2,)])
+        out["normal"] = table.array("normal", None, [(dim,)])
+        if not np.any(out["normal"]):
+            raise ValueError(f"{table.key('normal')}: a half-space's normal must not be zero")
+    if shape == "halfspace":
+        out["offset"] = table.number("offset", 0.0)  # b in n̂ · (x - x_0) <= b
+    else:
+        out["offset"] = table.array("offset", [0.0] * dim, [(dim,)])
     table.finish()
     return out
+
+
+REFERENCE_AXES = ("speed", "amplitude", "omega", "phase")
+
+
+def reference_axes(reference: dict, dim: int) -> dict:
+    """A resolved ``region.reference`` as per-axis lists of length ``dim``.
+
+    A number is the paper's form: ``speed`` moves axis 0, ``amplitude`` the sine of axis 1
+    (axis 0 when ``dim = 1``), ``omega`` and ``phase`` hold on every axis; a list gives one
+    value per axis.
+    """
+    out = {}
+    for key in REFERENCE_AXES:
+        value = reference[key]
+        if isinstance(value, list):
+            out[key] = [float(v) for v in value]
+        elif key in ("speed", "amplitude"):
+            axis = 0 if key == "speed" or dim == 1 else 1
+            out[key] = [float(value) if c == axis else 0.0 for c in range(dim)]
+        else:
+            out[key] = [float(value)] * dim
+    out["offset"] = list(reference["offset"])
+    return out
+
+
+def _vector_or_number(table: _Table, name: str, default, dim: int):
+    if isinstance(table.data.get(name, default), list):
+        return table.array(name, default, [(dim,)])
+    return table.number(name, default)
 
 
 def resolve(data: dict) -> dict:
@@ -188,18 +233,27 @@ def resolve(data: dict) -> dict:
         raise ValueError(f"t_final: {out['t_final']} is not a whole number of steps dt = {out['dt']}")
 
     rob = top.table("robots")
-    model = robots.get_model(rob.string("model", "two_link", tuple(robots.MODELS)))
-    x0 = rob.array("x0", PAPER_X0, [(None, 2)])
+    dim = int(rob.number("dim", 2, positive=True, integer=True))
+    model_name = rob.raw("model", "two_link")
+    if not isinstance(model_name, str):
+        raise ValueError(f"robots.model: expected a model name, got {model_name!r}")
+    model = robots.get_model(model_name, dim)
+    if dim != 2 and not rob.has("x0"):
+        raise ValueError(
+            f"robots.x0: robots.dim = {dim} needs the initial positions, [[x1, ..., x{dim}], ...]"
+        )
+    x0 = rob.array("x0", PAPER_X0, [(None, dim)])
     n = len(x0)
     if n < 1:
         raise ValueError("robots.x0: at least one robot is needed")
     P = model.num_params
     out["robots"] = {
-        "model": model.name,
+        "model": model_name,
+        "dim": dim,
         "theta": rob.array("theta", list(model.default_theta), [(P,), (n, P)], positive=True),
         "theta_hat0": rob.array("theta_hat0", [0.0] * P, [(P,), (n, P)]),  # [C4]
         "x0": x0,
-        "v0": rob.array("v0", PAPER_V0 if n == len(PAPER_V0) else None, [(n, 2)]),
+        "v0": rob.array("v0", PAPER_V0 if n == len(PAPER_V0) and dim == 2 else None, [(n, dim)]),
     }
     rob.finish()
 
@@ -245,36 +299,37 @@ def resolve(data: dict) -> dict:
 
     est = top.table("estimator")
     out["estimator"] = {
-        "z0": est.array("z0", [0.0, 0.0], [(2,), (n, 2)]),
-        "w0": est.array("w0", [0.0, 0.0], [(2,), (n, 2)]),
+        "z0": est.array("z0", [0.0] * dim, [(dim,), (n, dim)]),
+        "w0": est.array("w0", [0.0] * dim, [(dim,), (n, dim)]),
     }
     est.finish()
 
     reg = top.table("region")
     if reg.has("constraints"):
-        for k in ("shape", "radius", "axes", "offset"):
+        for k in ("shape", "radius", "axes", "normal", "offset"):
             if reg.has(k):
                 raise ValueError(f"region.{k}: give either region.constraints or a single shape, not both")
         items = reg.raw("constraints")
         if not isinstance(items, list) or not items:
             raise ValueError("region.constraints: expected a non-empty list of tables")
         constraints = [
-            _resolve_constraint(_Table(c, f"region.constraints[{k}]")) for k, c in enumerate(items)
+            _resolve_constraint(_Table(c, f"region.constraints[{k}]"), dim) for k, c in enumerate(items)
         ]
         region: dict[str, Any] = {"constraints": constraints}
     else:
         single = _Table(
-            {k: reg.raw(k) for k in ("shape", "radius", "axes", "offset") if reg.has(k)}, "region"
+            {k: reg.raw(k) for k in ("shape", "radius", "axes", "normal", "offset") if reg.has(k)}, "region"
         )
-        region = _resolve_constraint(single)
+        region = _resolve_constraint(single, dim)
         constraints = [region]
     ref = reg.table("reference")
     region["reference"] = {
         "kind": ref.string("kind", "sine", regions.REFERENCES),
-        "speed": ref.number("speed", 1.0),
-        "amplitude": ref.number("amplitude", 1.0),
-        "omega": ref.number("omega", 1.0),
-        "offset": ref.array("offset", [0.0, 0.0], [(2,)]),
+        "speed": _vector_or_number(ref, "speed", 1.0, dim),
+        "amplitude": _vector_or_number(ref, "amplitude", 1.0, dim),
+        "omega": _vector_or_number(ref, "omega", 1.0, dim),
+        "phase": _vector_or_number(ref, "phase", 0.0, dim),
+        "offset": ref.array("offset", [0.0] * dim, [(dim,)]),
     }
     ref.finish()
     reg.finish()
@@ -283,7 +338,7 @@ def resolve(data: dict) -> dict:
     gains = top.table("gains")
     num_constraints = len(constraints)
     out["gains"] = {
-        "K": gains.array("K", [3.0, 3.0], [(2,)], positive=True),
+        "K": gains.array("K", [3.0] * dim, [(dim,)], positive=True),
         "Gamma": gains.array("Gamma", [1.0] * P, [(P,)], positive=True),  # [C3]
         "gamma": gains.number("gamma", 15.0, positive=True),
         "eta": gains.number("eta", 10.0, nonnegative=True),
@@ -349,7 +404,7 @@ def resolve(data: dict) -> dict:
             f"modifications.repulsion_range: R_c = {mods['repulsion_range']} must be >= "
             f"collision.R = {R} (or 0: use R)"
         )
-    smallest = min(min(c["axes"]) if c["shape"] == "ellipse" else c["radius"] for c in constraints)
+    smallest = min(_smallest_size(c) for c in constraints)
     if mods["region_margin"] >= smallest:
         raise ValueError(
             f"modifications.region_margin: {mods['region_margin']} must be below the region's "
@@ -361,6 +416,24 @@ def resolve(data: dict) -> dict:
     _check_initial_separation(np.asarray(x0), r)
     _graph_from_resolved(out)  # connectivity and pinning
     return out
+
+
+def _smallest_size(constraint: dict) -> float:
+    """A constraint's smallest size (the region margin must stay below it); a half-space has none."""
+    if constraint["shape"] in regions.ELLIPTIC:
+        return min(constraint["axes"])
+    return constraint["radius"] if constraint["shape"] in regions.ROUND else math.inf
+
+
+def constraint_arrays(constraint: dict, dim: int) -> tuple[list, list]:
+    """``(size, c_k)`` of one resolved constraint, as ``RegionParams`` holds them."""
+    shape = constraint["shape"]
+    if shape == "halfspace":
+        normal = np.asarray(constraint["normal"], float)
+        unit = normal / np.linalg.norm(normal)
+        return unit.tolist(), (constraint["offset"] * unit).tolist()
+    size = [constraint["radius"]] * dim if shape in regions.ROUND else constraint["axes"]
+    return size, constraint["offset"]
 
 
 def _check_integrator(options: dict, num_robots: int) -> None:
@@ -441,6 +514,11 @@ class Scenario:
     def num_robots(self) -> int:
         return len(self.data["robots"]["x0"])
 
+    @property
+    def dim(self) -> int:
+        """``n``: the robots' configuration dimension."""
+        return self.data["robots"].get("dim", 2)
+
     def replace(self, **overrides) -> Scenario:
         """A copy with dotted keys overridden, e.g. ``replace(**{"gains.eta": 5.0})``."""
         data = copy.deepcopy(self.data)
@@ -477,6 +555,7 @@ class Scenario:
         return Config(
             num_robots=self.num_robots,
             robot_model=d["robots"]["model"],
+            dim=self.dim,
             shapes=tuple(c["shape"] for c in constraints),
             reference=d["region"]["reference"]["kind"],
             rho_mode=d["options"]["rho_mode"],
@@ -506,8 +585,8 @@ class Scenario:
         dtype = dtype or jnp.result_type(float)
         d, n = self.data, self.num_robots
         constraints = d["region"].get("constraints", [d["region"]])
-        size = [[c["radius"]] * 2 if c["shape"] == "circle" else c["axes"] for c in constraints]
-        ref = d["region"]["reference"]
+        size, offset = zip(*(constraint_arrays(c, self.dim) for c in constraints))
+        ref = reference_axes(d["region"]["reference"], self.dim)
         gains = d["gains"]
         arr = lambda v: _host_array(v, dtype)  # noqa: E731
         return Params(
@@ -520,13 +599,12 @@ class Scenario:
             beta0=arr(gains["beta0"]),
             r=arr(d["collision"]["r"]),
             R=arr(d["collision"]["R"]),
-            region=regions.RegionParams(
-                size=arr(size), offset=arr([c["offset"] for c in constraints]), l=arr(gains["l"])
-            ),
+            region=regions.RegionParams(size=arr(list(size)), offset=arr(list(offset)), l=arr(gains["l"])),
             reference=regions.ReferenceParams(
                 speed=arr(ref["speed"]),
                 amplitude=arr(ref["amplitude"]),
                 omega=arr(ref["omega"]),
+                phase=arr(ref["phase"]),
                 offset=arr(ref["offset"]),
             ),
             graph=_graph_from_resolved(d, dtype),
@@ -606,14 +684,22 @@ def _swarm(**options) -> dict:
     return swarm_data(**options)
 
 
-PRESETS = {"paper": dict, "paper-stabilized": _paper_stabilized, "swarm": _swarm}
-PRESET_OPTIONS = {"swarm": ("num_robots", "seed", "spacing", "jitter", "k", "pinned_fraction", "t_final")}
+def _swarm3d(**options) -> dict:
+    from .swarm import swarm3d_data
+
+    return swarm3d_data(**options)
+
+
+PRESETS = {"paper": dict, "paper-stabilized": _paper_stabilized, "swarm": _swarm, "swarm3d": _swarm3d}
+_SWARM_OPTIONS = ("num_robots", "seed", "spacing", "jitter", "k", "pinned_fraction", "t_final")
+PRESET_OPTIONS = {"swarm": _SWARM_OPTIONS, "swarm3d": _SWARM_OPTIONS}
 
 
 def preset(name: str, **options) -> Scenario:
     """A built-in scenario: ``paper`` is the paper's Section 3 example, ``paper-stabilized``
     the same with the modifications that make it meet the paper's claims, ``swarm`` a large
-    swarm (options ``num_robots``, ``seed``, ...; see :mod:`regionreach_jax.swarm`)."""
+    planar swarm and ``swarm3d`` one of 3-D damped point masses (options ``num_robots``,
+    ``seed``, ...; see :mod:`regionreach_jax.swarm`)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; known presets: {sorted(PRESETS)}")
     allowed = PRESET_OPTIONS.get(name, ())

@@ -323,7 +323,7 @@ def _reference_along(ref, t, *, kind: str):
 
 
 def reference_along(scenario: Scenario, t) -> tuple[np.ndarray, np.ndarray]:
-    """``x_0(t)`` and ``ẋ_0(t)`` at the times ``t [T]``, ``[T, 2]`` each (the package's own formula)."""
+    """``x_0(t)`` and ``ẋ_0(t)`` at the times ``t [T]``, ``[T, n]`` each (the package's own formula)."""
     ref = scenario.params(jnp.asarray(t).dtype).reference
     kind = scenario.data["region"]["reference"]["kind"]
     x0, xd0 = _reference_along(ref, jnp.asarray(t), kind=kind)

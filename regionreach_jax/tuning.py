@@ -238,7 +238,7 @@ def _robot_sum(values, num_batch: int):
 
 
 def _pair_distances(x):
-    """``[P, *B]`` distances of the pairs ``i < j`` of ``x [N, 2, *B]``."""
+    """``[P, *B]`` distances of the pairs ``i < j`` of ``x [N, n, *B]``."""
     i, j = np.triu_indices(x.shape[0], k=1)
     d2 = jnp.sum((x[i] - x[j]) ** 2, axis=1)
     return jnp.sqrt(jnp.maximum(d2, 1e-30))
