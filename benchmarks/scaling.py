@@ -1,13 +1,15 @@
-"""Scaling with the number of robots: time per RK4 step of the ``swarm`` preset, all pairs vs
-the neighbour list, float32 and float64, each case in its own process (its own peak memory).
+"""Scaling with the number of robots: time per RK4 step of the ``swarm`` preset (2-D) and the
+``swarm3d`` preset (3-D damped point masses), all pairs vs the neighbour list, float32 and
+float64, each case in its own process (its own peak memory).
 
     python benchmarks/scaling.py [--sizes 8 64 512 4096 32768 131072] [--steps 200]
-                                 [--json PATH] [--plot PATH]
+                                 [--dims 2 3] [--json PATH] [--plot PATH]
     regionreach bench scaling [--json PATH]          (the same)
 
 All pairs is run up to ``--max-all-pairs`` robots (its N^2 arrays; above 512 robots over
 ``--big-steps`` steps and one timed run, since a step then takes about a second). The fitted exponent is
-the slope of log(time per step) against log(N) for the neighbour list over 4096..131072.
+the slope of log(time per step) against log(N) for the neighbour list over 4096..131072, per
+dimension.
 The reference line is jax-md's neighbour-list soft-sphere force per particle on the same
 machine, measured when jax-md is importable (``pip install jax-md``; it is not a dependency)
 or by the interpreter given with ``--jaxmd-python``.
@@ -24,8 +26,10 @@ import subprocess
 import sys
 import time
 
+PRESETS = {2: "swarm", 3: "swarm3d"}
 
-def run_case(n: int, interactions: str, dtype_name: str, steps: int, repeats: int = 2) -> dict:
+
+def run_case(n: int, interactions: str, dtype_name: str, steps: int, repeats: int = 2, dim: int = 2) -> dict:
     import jax
 
     if dtype_name == "float64":
@@ -37,7 +41,7 @@ def run_case(n: int, interactions: str, dtype_name: str, steps: int, repeats: in
 
     dtype = jnp.float64 if dtype_name == "float64" else jnp.float32
     t0 = time.perf_counter()
-    scenario = rr.preset("swarm", num_robots=n).replace(
+    scenario = rr.preset(PRESETS[dim], num_robots=n).replace(
         t_final=steps * 1e-3, save_every=steps, **{"options.interactions": interactions}
     )
     cfg, params = scenario.config(), scenario.params(dtype)
@@ -57,6 +61,7 @@ def run_case(n: int, interactions: str, dtype_name: str, steps: int, repeats: in
     overflow = bool(carry.neighbors.overflow) if carry.neighbors is not None else False
     return {
         "N": n,
+        "dim": dim,
         "interactions": interactions,
         "dtype": dtype_name,
         "steps": steps,
@@ -113,13 +118,17 @@ def _child(args_list: list[str], python: str = sys.executable) -> dict | None:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="float64"):
+def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="float64", dim=2):
     import numpy as np
 
     pts = [
         (r["N"], r["us_per_step"])
         for r in rows
-        if r and r["interactions"] == interactions and r["dtype"] == dtype and lo <= r["N"] <= hi
+        if r
+        and r["interactions"] == interactions
+        and r["dtype"] == dtype
+        and r.get("dim", 2) == dim
+        and lo <= r["N"] <= hi
     ]
     if len(pts) < 2:
         return None
@@ -127,27 +136,33 @@ def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="
     return float(np.polyfit(n, t, 1)[0])
 
 
-def plot(rows, path, exponent):
+def plot(rows, path, exponents):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 5))
-    for interactions, marker in (("all-pairs", "s"), ("neighbor-list", "o")):
-        for dtype, ls in (("float64", "-"), ("float32", "--")):
-            pts = sorted(
-                (r["N"], r["us_per_step"])
-                for r in rows
-                if r and r["interactions"] == interactions and r["dtype"] == dtype
-            )
-            if pts:
-                ax.loglog(*zip(*pts), marker=marker, ls=ls, label=f"{interactions}, {dtype}")
+    for dim in sorted({r.get("dim", 2) for r in rows if r}):
+        for interactions, marker in (("all-pairs", "s"), ("neighbor-list", "o")):
+            for dtype, ls in (("float64", "-"), ("float32", "--")):
+                pts = sorted(
+                    (r["N"], r["us_per_step"])
+                    for r in rows
+                    if r
+                    and r["interactions"] == interactions
+                    and r["dtype"] == dtype
+                    and r.get("dim", 2) == dim
+                )
+                if pts:
+                    style = {"marker": marker, "ls": ls, "alpha": 1.0 if dim == 2 else 0.7}
+                    ax.loglog(*zip(*pts), **style, label=f"{dim}-D, {interactions}, {dtype}")
     ax.set_xlabel("robots N")
     ax.set_ylabel("µs per RK4 step")
-    title = "swarm preset, time per step"
-    if exponent is not None:
-        title += f" (neighbour list, float64: N^{exponent:.2f} over 4096..131072)"
+    title = "swarm presets, time per step"
+    fits = [f"{dim}-D N^{e:.2f}" for dim, e in sorted(exponents.items()) if e is not None]
+    if fits:
+        title += f" (neighbour list, float64, 4096..131072: {', '.join(fits)})"
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
@@ -161,6 +176,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--sizes", type=int, nargs="+", default=[8, 64, 512, 4096, 32768, 131072])
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--dtypes", nargs="+", default=["float32", "float64"])
+    parser.add_argument("--dims", type=int, nargs="+", default=[2, 3], choices=sorted(PRESETS))
     parser.add_argument("--max-all-pairs", type=int, default=4096)
     parser.add_argument(
         "--big-steps",
@@ -171,22 +187,24 @@ def main(argv=None) -> dict:
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--plot", type=pathlib.Path, default=pathlib.Path("benchmarks/scaling.png"))
     parser.add_argument("--jaxmd-python", help="a Python with jax-md installed, for the reference line")
-    parser.add_argument("--case", nargs=3, help=argparse.SUPPRESS)  # child: N INTERACTIONS DTYPE
+    parser.add_argument("--case", nargs=4, help=argparse.SUPPRESS)  # child: N INTERACTIONS DTYPE DIM
     parser.add_argument("--jaxmd-case", help=argparse.SUPPRESS)  # child: DTYPE
     args = parser.parse_args(argv)
     if args.case:
         big = args.case[1] == "all-pairs" and int(args.case[0]) > 512
         steps, repeats = (args.big_steps, 1) if big else (args.steps, 2)
-        print(json.dumps(run_case(int(args.case[0]), args.case[1], args.case[2], steps, repeats)))
+        n, interactions, dtype, dim = args.case
+        print(json.dumps(run_case(int(n), interactions, dtype, steps, repeats, int(dim))))
         return {}
     if args.jaxmd_case:
         print(json.dumps(run_jaxmd(args.jaxmd_case)))
         return {}
     rows = []
-    print(f"swarm preset, {args.steps} RK4 steps per case")
-    head = f"{'N':>8}{'interactions':>15}{'dtype':>9}{'us/step':>12}{'us/robot-step':>15}"
+    print(f"swarm presets (2-D: swarm, 3-D: swarm3d), {args.steps} RK4 steps per case")
+    head = f"{'dim':>4}{'N':>8}{'interactions':>15}{'dtype':>9}{'us/step':>12}{'us/robot-step':>15}"
     print(head + f"{'compile s':>11}{'peak MB':>9}")
-    for n in args.sizes:
+    cases = [(dim, n) for dim in args.dims for n in args.sizes]
+    for dim, n in cases:
         for interactions in ("all-pairs", "neighbor-list"):
             if interactions == "all-pairs" and n > args.max_all_pairs:
                 continue
@@ -197,6 +215,7 @@ def main(argv=None) -> dict:
                         str(n),
                         interactions,
                         dtype,
+                        str(dim),
                         "--steps",
                         str(args.steps),
                         "--big-steps",
@@ -207,12 +226,13 @@ def main(argv=None) -> dict:
                     continue
                 rows.append(row)
                 print(
-                    f"{n:>8}{interactions:>15}{dtype:>9}{row['us_per_step']:>12.1f}{row['us_per_robot_step']:>15.3f}"
+                    f"{dim:>4}{n:>8}{interactions:>15}{dtype:>9}{row['us_per_step']:>12.1f}{row['us_per_robot_step']:>15.3f}"
                     f"{row['compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
                     + ("  OVERFLOW" if row["overflow"] else "")
                 )
     exponent = fit_exponent(rows)
     exponent32 = fit_exponent(rows, dtype="float32")
+    exponents_3d = {dtype: fit_exponent(rows, dtype=dtype, dim=3) for dtype in ("float64", "float32")}
     jaxmd = {}
     python = sys.executable
     try:
@@ -224,7 +244,11 @@ def main(argv=None) -> dict:
             row = _child(["--jaxmd-case", dtype], python=python)
             if row:
                 jaxmd[dtype] = row["us_per_particle"]
-    print(f"fitted exponent (neighbour list, 4096..131072): float64 {exponent}, float32 {exponent32}")
+    print(f"fitted exponent (2-D neighbour list, 4096..131072): float64 {exponent}, float32 {exponent32}")
+    print(
+        "fitted exponent (3-D neighbour list, 4096..131072): "
+        f"float64 {exponents_3d['float64']}, float32 {exponents_3d['float32']}"
+    )
     for dtype, cost in jaxmd.items():
         ours = [
             r
@@ -239,11 +263,13 @@ def main(argv=None) -> dict:
         "rows": rows,
         "exponent_4096_131072": exponent,
         "exponent_4096_131072_float32": exponent32,
+        "exponent_3d_4096_131072": exponents_3d["float64"],
+        "exponent_3d_4096_131072_float32": exponents_3d["float32"],
         "jaxmd_us_per_particle": jaxmd.get("float64", jaxmd.get("float32")),
         "jaxmd_us_per_particle_by_dtype": jaxmd or None,
     }
     if args.plot:
-        plot(rows, args.plot, exponent)
+        plot(rows, args.plot, {2: exponent, 3: exponents_3d["float64"]})
         print(f"wrote {args.plot}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

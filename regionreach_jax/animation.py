@@ -10,6 +10,11 @@ region's reference point, per frame:
 - a faint circle of radius R about each robot, red while the robot is within r of another;
 - the time, and the event once the run has stopped.
 
+Runs with ``n = 3`` draw in an ``mplot3d`` view that follows the region and turns slowly about
+the vertical axis (half a turn over the animation): the region's balls and ellipsoids as
+wireframes, the robots with their trails, the pinned robots ringed and robots within ``r``
+of another in red.
+
 GIF goes through Pillow (matplotlib's own writer). MP4 needs an ffmpeg binary: one on the
 PATH, or the one the optional ``imageio-ffmpeg`` package ships (``pip install
 'regionreach-jax[video]'``). Swarms above ``max_robots`` draw every robot as a faint dot and
@@ -30,7 +35,7 @@ from matplotlib import animation as mpl_animation  # noqa: E402
 from matplotlib.collections import EllipseCollection, LineCollection  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from .plotting import _default_colors, _region_outline  # noqa: E402
+from .plotting import _default_colors, _region_outline, _semi_axes  # noqa: E402
 from .scenario import load_scenario  # noqa: E402
 from .simulation import reference_along  # noqa: E402
 
@@ -139,7 +144,12 @@ def animate(
     scenario, traj, run_metrics = load_run(run)
     rows = frame_rows(len(traj["t"]), every, max_frames)
     t_all, x_all = traj["t"], traj["x"]
-    n = x_all.shape[1]
+    n, dim = x_all.shape[1:]
+    if dim not in (2, 3):
+        raise ValueError(f"animate: draws runs with robots.dim = 2 or 3, this one has {dim}")
+    if dim == 3:
+        fig, draw = _scene_3d(scenario, traj, run_metrics, rows, max_robots, dpi)
+        return _write(fig, draw, rows, out, writer, dpi, progress)
     shown = np.arange(n) if n <= max_robots else np.linspace(0, n - 1, max_robots).astype(int)
     data = scenario.data
     r, R = data["collision"]["r"], data["collision"]["R"]
@@ -199,7 +209,9 @@ def animate(
         x = x_all[row]
         center = centers[k]
         for line, con in zip(outlines, constraints):
-            line.set_data(*_region_outline(con, center))
+            outline = _region_outline(con, center)
+            if outline is not None:
+                line.set_data(*outline)
         xs = x[shown]
         robots.set_offsets(xs)
         rings.set_offsets(xs[pinned_shown] if len(pinned_shown) else np.empty((0, 2)))
@@ -223,6 +235,10 @@ def animate(
             title.set_color("crimson")
         return ()
 
+    return _write(fig, draw, rows, out, writer, dpi, progress)
+
+
+def _write(fig, draw, rows, out, writer, dpi, progress) -> pathlib.Path:
     movie = mpl_animation.FuncAnimation(fig, draw, frames=len(rows), blit=False)
     bar = None
     if progress:
@@ -240,5 +256,84 @@ def animate(
 
 
 def _outline_extent(constraint) -> float:
-    radius = constraint["radius"] if constraint["shape"] == "circle" else max(constraint["axes"])
-    return radius + float(np.max(np.abs(constraint["offset"])))
+    axes = _semi_axes(constraint)
+    if axes is None:  # a half-space: no size of its own
+        return 0.0
+    return max(axes) + float(np.max(np.abs(constraint["offset"])))
+
+
+def _scene_3d(scenario, traj, run_metrics, rows, max_robots, dpi):
+    """The figure and per-frame ``draw`` of a 3-D run (see the module's docstring)."""
+    t_all, x_all = traj["t"], traj["x"]
+    n = x_all.shape[1]
+    shown = np.arange(n) if n <= max_robots else np.linspace(0, n - 1, max_robots).astype(int)
+    data = scenario.data
+    r, R = data["collision"]["r"], data["collision"]["R"]
+    constraints = [c for c in data["region"].get("constraints", [data["region"]]) if _semi_axes(c)]
+    centers, _ = reference_along(scenario, t_all[rows])
+    pinned = np.isin(shown, np.flatnonzero(np.asarray(scenario.params().graph.pin) > 0))
+    colors = _default_colors(n)[shown] if n <= 10 else np.tile(plt.cm.tab10(0), (len(shown), 1))
+    trail_rows = (
+        max(1, int(round(TRAIL_SECONDS / max(np.median(np.diff(t_all)), 1e-12)))) if len(t_all) > 1 else 1
+    )
+    extent = max([_outline_extent(c) for c in constraints] + [R])
+    spread = np.linalg.norm(x_all[rows][:, shown] - centers[:, None], axis=-1)
+    spread = spread[np.isfinite(spread)]
+    half = 1.1 * min(max(extent, spread.max(initial=0.0)), 10 * extent) + R
+    u, w = np.meshgrid(np.linspace(0, 2 * np.pi, 20), np.linspace(0, np.pi, 10))
+    sphere = np.stack([np.cos(u) * np.sin(w), np.sin(u) * np.sin(w), np.cos(w)])
+
+    fig = plt.figure(figsize=(6.4, 6.4), dpi=dpi)
+    ax = fig.add_subplot(projection="3d")
+    fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.93)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_zlabel("z")
+    try:
+        ax.set_box_aspect((1, 1, 1))
+    except AttributeError:  # pragma: no cover - matplotlib < 3.3
+        pass
+    first = x_all[rows[0]]
+    robots = ax.scatter(*first[shown].T, s=22, color=colors, depthshade=False)
+    rings = ax.scatter(*first[shown][pinned].T, s=90, facecolors="none", edgecolors="k", lw=1.0)
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection
+
+    trails = ax.add_collection(Line3DCollection([], colors=colors, linewidths=0.8, alpha=0.6))
+    clock = ax.text2D(0.02, 0.97, "", transform=ax.transAxes, va="top", fontsize=10)
+    title = ax.set_title(scenario.name)
+    event_time = run_metrics.get("event_time")
+    event_text = (
+        f"{run_metrics.get('status', 'stopped')} at t = {event_time:.3f} s"
+        if event_time is not None
+        else None
+    )
+    wires = []
+
+    def draw(k):
+        row = rows[k]
+        x = x_all[row]
+        center = centers[k]
+        for wire in wires:
+            wire.remove()
+        wires.clear()
+        for con in constraints:
+            c = center + np.asarray(con["offset"])
+            surface = c[:, None, None] + np.asarray(_semi_axes(con))[:3, None, None] * sphere
+            wires.append(ax.plot_wireframe(*surface, color="0.55", lw=0.4))
+        xs = x[shown]
+        robots._offsets3d = tuple(xs.T)
+        rings._offsets3d = tuple(xs[pinned].T)
+        close = _nearest(x, shown) <= r
+        robots.set_color(np.where(close[:, None], [[0.86, 0.08, 0.24, 1.0]], colors))
+        start = max(0, row - trail_rows)
+        trails.set_segments(np.transpose(x_all[start : row + 1, shown], (1, 0, 2)))
+        for setter, c in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), center):
+            setter(c - half, c + half)
+        ax.view_init(elev=22, azim=-60 + 180 * k / max(1, len(rows) - 1))  # half a turn in all
+        clock.set_text(f"t = {t_all[row]:.2f} s")
+        if event_text and (t_all[row] >= event_time or k == len(rows) - 1):
+            title.set_text(f"{scenario.name}: {event_text}")
+            title.set_color("crimson")
+        return ()
+
+    return fig, draw

@@ -380,3 +380,48 @@ def test_the_3d_user_model_files_sweep_and_tune(monkeypatch):
     tuned = rr.tune(tuning.parse_tune(data, base_dir=folder))
     assert np.all(np.isfinite(tuned.losses)) and len(tuned.losses) == 2
     assert {row["step"] for row in tuned.history} >= {0, 1}
+
+
+def test_a_3d_run_draws_its_figure_and_animates(tmp_path):
+    from PIL import Image
+
+    from regionreach_jax import animation, plotting
+
+    result = rr.simulate(damped_point_masses_3d(t_final=0.3).replace(save_every=10))
+    run = result.save(tmp_path / "run")
+    fig = plotting.fig1(result, run / "figure.png")
+    assert (run / "figure.png").stat().st_size > 10_000
+    del fig
+    out = animation.animate(run, tmp_path / "turning.gif", max_frames=4, dpi=40)
+    with Image.open(out) as gif:
+        assert gif.n_frames == 4 and gif.size == (256, 256)
+        first = np.asarray(gif.convert("RGB"))
+        gif.seek(3)
+        last = np.asarray(gif.convert("RGB"))
+    assert first.std() > 0 and np.any(first != last)
+
+
+def test_a_4d_run_refuses_to_animate_but_draws_its_figure(tmp_path):
+    from regionreach_jax import animation, plotting
+
+    x0 = (np.random.default_rng(0).uniform(-2, 2, (3, 4))).tolist()
+    data = {
+        "t_final": 0.05,
+        "save_every": 10,
+        "robots": {"model": "double_integrator", "dim": 4, "x0": x0, "v0": np.zeros((3, 4)).tolist()},
+        "graph": {"kind": "complete"},
+    }
+    result = rr.simulate(rr.Scenario.from_dict(data))
+    plotting.fig1(result, tmp_path / "figure.png")
+    with pytest.raises(ValueError, match="robots.dim = 2 or 3"):
+        animation.animate(result.save(tmp_path / "run4"))
+
+
+def test_the_guide_s_3d_scenario_resolves_and_runs():
+    import re
+    import tomllib
+
+    text = (ROOT / "docs/dimensions.md").read_text()
+    block = re.findall(r"```toml\n(.*?)```", text, re.S)[0]
+    scenario = rr.Scenario.from_dict(tomllib.loads(block)).replace(t_final=0.2)
+    assert scenario.dim == 3 and rr.simulate(scenario).metrics["completed"]
