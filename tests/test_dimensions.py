@@ -425,3 +425,32 @@ def test_the_guide_s_3d_scenario_resolves_and_runs():
     block = re.findall(r"```toml\n(.*?)```", text, re.S)[0]
     scenario = rr.Scenario.from_dict(tomllib.loads(block)).replace(t_final=0.2)
     assert scenario.dim == 3 and rr.simulate(scenario).metrics["completed"]
+
+
+@pytest.mark.parametrize(
+    "axes",
+    [
+        {
+            "region.reference.speed[2]": {"values": [0.1, 0.4]},
+            "region.reference.omega": {"values": [[1.0, 2.0, 3.0], [0.5, 0.5, 0.5]]},
+        },
+        {"gains.K": {"values": [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]}, "region.radius": {"values": [1.2, 2.0]}},
+    ],
+)
+def test_3d_members_built_as_arrays_equal_resolved_members(axes, monkeypatch):
+    from test_members import assert_same_params
+
+    from regionreach_jax import sweeps as sw
+
+    monkeypatch.chdir(ROOT)
+    spec = rr.parse_sweep(
+        {"base": "underwater_3d.toml", "mode": "zip", "overrides": {"t_final": 0.1}, "axes": axes},
+        base_dir=ROOT / "sweeps",
+    )
+    from regionreach_jax import members
+
+    columns = {key: axis["values"] for key, axis in axes.items()}
+    assert members.build(spec.base, columns, jnp.float64) is not None  # the array path, not a fallback
+    indices = list(range(spec.num_members))
+    built = sw.member_params(spec, indices, jnp.float64)
+    assert_same_params(built, sw._resolved_member_params(spec, indices, jnp.float64))

@@ -50,6 +50,14 @@ SWEEPS = {
             "collision.R": {"uniform": [0.6, 0.7]},
         },
     },
+    "reference numbers in the paper's form": {
+        "mode": "zip",
+        "axes": {
+            "region.reference.speed": {"values": [0.5, 1.5]},
+            "region.reference.amplitude": {"values": [0.2, 2.0]},
+            "region.reference.phase": {"values": [0.0, 0.7]},
+        },
+    },
     "initial conditions with r": {
         "axes": {"collision.r": {"values": [0.05, 0.1]}},
         "initial_conditions": {"perturbations": 3, "x_scale": 0.05},
