@@ -185,7 +185,12 @@ def main(argv=None) -> dict:
         help="steps (and one timed run) for all-pairs cases above 512 robots",
     )
     parser.add_argument("--json", type=pathlib.Path)
-    parser.add_argument("--plot", type=pathlib.Path, default=pathlib.Path("benchmarks/scaling.png"))
+    parser.add_argument(
+        "--plot",
+        type=lambda text: pathlib.Path(text) if text else None,
+        default=pathlib.Path("benchmarks/scaling.png"),
+        help="where to draw the figure ('' for none)",
+    )
     parser.add_argument("--jaxmd-python", help="a Python with jax-md installed, for the reference line")
     parser.add_argument("--case", nargs=4, help=argparse.SUPPRESS)  # child: N INTERACTIONS DTYPE DIM
     parser.add_argument("--jaxmd-case", help=argparse.SUPPRESS)  # child: DTYPE
