@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .controller import Params
-from .scenario import MODIFICATION_NUMBERS, Scenario, _number
+from .scenario import MODIFICATION_NUMBERS, Scenario, _number, reference_kind
 
 _NONNEGATIVE_MODS = ("estimator_kappa", "sigma", "region_margin", "repulsion_range")
 
@@ -50,9 +50,8 @@ DIRECT: dict[str, tuple[tuple[str, ...], str | None]] = {
 }
 """Dotted scenario key -> (path of the ``Params`` leaf it sets, its sign rule). A key may
 index a vector entry (``gains.K[0]``); ``region.radius`` (a single ball) sets every entry
-of the region's size; a reference number given as a number in the base (the paper's form, see
-``scenario.reference_axes``) sets the axis it moves (``speed``: 0, ``amplitude``: 1) or every
-axis (``omega``, ``phase``)."""
+of the region's size; a reference number beside per-axis lists (``scenario.reference_numbers``)
+sets the axis it moves (``speed``: 0, ``amplitude``: 1) or every axis (``omega``, ``phase``)."""
 
 _VECTOR_KEYS = ("gains.K", "gains.Gamma", "gains.l") + tuple(
     f"region.reference.{name}" for name in ("speed", "amplitude", "omega", "phase")
@@ -74,14 +73,14 @@ def _leaf_path(base: Scenario, key: str):
         return None
     path, rule = DIRECT[name]
     if name.startswith("region.reference."):
-        given = base.data["region"]["reference"][name.rsplit(".", 1)[1]]
-        if isinstance(given, list):
-            return path, index, rule
-        if index is not None:
-            return None
-        if path[1] in ("speed", "amplitude"):
-            return path, 0 if path[1] == "speed" or base.dim == 1 else 1, rule
-        return path, "every", rule
+        reference = base.data["region"]["reference"]
+        given = reference[path[1]]
+        if isinstance(given, list) or index is not None:
+            return (path, index, rule) if isinstance(given, list) else None
+        if reference_kind(reference) == "sine_axes":  # a number beside lists: its paper-form axis
+            if path[1] in ("speed", "amplitude"):
+                return path, 0 if path[1] == "speed" or base.dim == 1 else 1, rule
+            return path, "every", rule
     return path, index, rule
 
 

@@ -13,9 +13,12 @@ Paper symbols (docs/MODEL.md "Region", eqs. 2-7):
   ``x`` and a region reference ``z`` (the true ``x_0`` or robot ``i``'s estimate ``x̂_0^i``).
 * ``Δξ̂_i = ∇P(x_i; x̂_0^i)`` comes from ``jax.grad`` and its time derivative
   ``∇²P (v_i - w_i)`` from ``jax.jvp``; nothing here is differentiated by hand.
-* ``x_0(t)``, per axis ``c``: ``offset_c + speed_c t + amplitude_c sin(omega_c t + phase_c)``
-  (the paper's ``(t, sin t)`` is speed ``(1, 0)``, amplitude ``(0, 1)``), with ``ẋ_0`` and
-  ``ẍ_0`` exact (forward-mode derivatives of ``x_0``).
+* ``x_0(t)``, with ``ẋ_0`` and ``ẍ_0`` exact (forward-mode derivatives of ``x_0``):
+  ``sine``, the paper's form ``(speed t, amplitude sin(omega t + phase)) + offset`` (numbers;
+  axes 0 and 1, both on axis 0 in 1-D); ``sine_axes``, per axis ``c``:
+  ``offset_c + speed_c t + amplitude_c sin(omega_c t + phase_c)`` (a scenario whose reference
+  gives any of them as a list); ``static``, ``offset``. The paper's form stays a kind of its
+  own so its step computes one sine per member, not one per axis.
 
 Layout: points are ``[N, n, *B]`` (robot, component, then any ensemble axes); per-member
 parameters carry the same trailing ``*B`` (``size``: ``[K, n, *B]``, ``l``: ``[K, *B]``).
@@ -36,6 +39,8 @@ SHAPES = ("circle", "ball", "ellipse", "ellipsoid", "halfspace")
 ROUND = ("circle", "ball")
 ELLIPTIC = ("ellipse", "ellipsoid")
 REFERENCES = ("sine", "static")
+"""Reference kinds of a scenario file; the config's kind is ``sine_axes`` for a per-axis sine."""
+KINDS = ("sine", "sine_axes", "static")
 
 
 @jax.tree_util.register_dataclass
@@ -58,11 +63,11 @@ class RegionParams:
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class ReferenceParams:
-    """``x_0(t) = offset + speed t + amplitude sin(omega t + phase)`` per axis (``sine``), or
-    ``offset`` (``static``).
+    """The reference's numbers (see :func:`reference_position` for the formulas).
 
     Attributes:
-      speed, amplitude, omega, phase, offset: ``[n, *B]``.
+      speed, amplitude, omega, phase: ``[*B]`` (``sine``, ``static``) or ``[n, *B]`` (``sine_axes``).
+      offset: ``[n, *B]``.
     """
 
     speed: jax.Array
@@ -133,10 +138,17 @@ def shrunk(shapes: tuple[str, ...], region: RegionParams, margin) -> RegionParam
 def reference_position(kind: str, ref: ReferenceParams, t) -> jax.Array:
     """``x_0(t)``, ``[n, *B]`` (``t``: ``[]`` or ``[*B]``)."""
     if kind == "sine":
+        along = ref.speed * t + 0.0 * ref.amplitude
+        wave = ref.amplitude * jnp.sin(ref.omega * t + ref.phase)
+        dim = ref.offset.shape[0]
+        if dim == 1:
+            return jnp.stack([along + wave]) + ref.offset
+        return jnp.stack([along, wave] + [0.0 * along] * (dim - 2)) + ref.offset
+    if kind == "sine_axes":
         return ref.speed * t + ref.amplitude * jnp.sin(ref.omega * t + ref.phase) + ref.offset
     if kind == "static":
         return ref.offset + 0.0 * t
-    raise ValueError(f"unknown reference kind {kind!r}; expected one of {REFERENCES}")
+    raise ValueError(f"unknown reference kind {kind!r}; expected one of {KINDS}")
 
 
 def reference_state(kind: str, ref: ReferenceParams, t):
@@ -151,9 +163,11 @@ def reference_state(kind: str, ref: ReferenceParams, t):
 
 
 def reference_acceleration_bound(kind: str, ref: ReferenceParams) -> float:
-    """A bound on ``sup_t |ẍ_0(t)|`` (host side): ``|(amplitude_c omega_c^2)_c|`` for ``sine``
-    (attained when the axes' sines peak together, as for the paper's single moving axis), 0 for
-    ``static``."""
+    """A bound on ``sup_t |ẍ_0(t)|`` (host side): ``|amplitude| omega^2`` for ``sine`` (exact),
+    ``|(amplitude_c omega_c^2)_c|`` for ``sine_axes`` (attained when the axes' sines peak
+    together), 0 for ``static``."""
     if kind == "sine":
+        return float(abs(ref.amplitude) * ref.omega**2)
+    if kind == "sine_axes":
         return float(np.linalg.norm(np.asarray(ref.amplitude) * np.asarray(ref.omega) ** 2))
     return 0.0

@@ -186,13 +186,21 @@ def _resolve_constraint(table: _Table, dim: int) -> dict:
 REFERENCE_AXES = ("speed", "amplitude", "omega", "phase")
 
 
-def reference_axes(reference: dict, dim: int) -> dict:
-    """A resolved ``region.reference`` as per-axis lists of length ``dim``.
+def reference_kind(reference: dict) -> str:
+    """The config's reference kind: ``sine_axes`` where a sine reference gives any of its
+    numbers per axis (a list), else the file's ``kind``."""
+    if reference["kind"] == "sine" and any(isinstance(reference[key], list) for key in REFERENCE_AXES):
+        return "sine_axes"
+    return reference["kind"]
 
-    A number is the paper's form: ``speed`` moves axis 0, ``amplitude`` the sine of axis 1
-    (axis 0 when ``dim = 1``), ``omega`` and ``phase`` hold on every axis; a list gives one
-    value per axis.
-    """
+
+def reference_numbers(reference: dict, dim: int) -> dict:
+    """A resolved ``region.reference`` as ``ReferenceParams`` holds it: numbers for the
+    paper's form (``sine``, ``static``), per-axis lists of length ``dim`` for ``sine_axes``,
+    where a number given beside lists is the paper's form of that one key (``speed`` on axis
+    0, ``amplitude`` on axis 1, or axis 0 in 1-D; ``omega`` and ``phase`` on every axis)."""
+    if reference_kind(reference) != "sine_axes":
+        return {key: float(reference[key]) for key in REFERENCE_AXES} | {"offset": list(reference["offset"])}
     out = {}
     for key in REFERENCE_AXES:
         value = reference[key]
@@ -557,7 +565,7 @@ class Scenario:
             robot_model=d["robots"]["model"],
             dim=self.dim,
             shapes=tuple(c["shape"] for c in constraints),
-            reference=d["region"]["reference"]["kind"],
+            reference=reference_kind(d["region"]["reference"]),
             rho_mode=d["options"]["rho_mode"],
             coupling=d["modifications"]["coupling"],
             gain_law=d["modifications"]["gain_law"],
@@ -586,7 +594,7 @@ class Scenario:
         d, n = self.data, self.num_robots
         constraints = d["region"].get("constraints", [d["region"]])
         size, offset = zip(*(constraint_arrays(c, self.dim) for c in constraints))
-        ref = reference_axes(d["region"]["reference"], self.dim)
+        ref = reference_numbers(d["region"]["reference"], self.dim)
         gains = d["gains"]
         arr = lambda v: _host_array(v, dtype)  # noqa: E731
         return Params(

@@ -21,7 +21,7 @@ import numpy as np
 from . import graph as graph_lib
 from . import integrate, metrics, regions
 from .controller import STATE_FIELDS, Config, Params, State, closed_loop
-from .scenario import Scenario
+from .scenario import Scenario, reference_kind
 
 RK4_STOPS = ("diverged", "barrier_crossed")
 """Fixed-step verdicts a recheck reruns adaptively (a stop that the step size may have caused)."""
@@ -325,7 +325,7 @@ def _reference_along(ref, t, *, kind: str):
 def reference_along(scenario: Scenario, t) -> tuple[np.ndarray, np.ndarray]:
     """``x_0(t)`` and ``ẋ_0(t)`` at the times ``t [T]``, ``[T, n]`` each (the package's own formula)."""
     ref = scenario.params(jnp.asarray(t).dtype).reference
-    kind = scenario.data["region"]["reference"]["kind"]
+    kind = reference_kind(scenario.data["region"]["reference"])
     x0, xd0 = _reference_along(ref, jnp.asarray(t), kind=kind)
     return np.asarray(x0), np.asarray(xd0)
 
@@ -364,7 +364,7 @@ def theorem_condition(scenario: Scenario) -> dict:
     """
     params = scenario.params(jnp.float32)
     accel = regions.reference_acceleration_bound(
-        scenario.data["region"]["reference"]["kind"], jax.tree.map(np.asarray, params.reference)
+        reference_kind(scenario.data["region"]["reference"]), jax.tree.map(np.asarray, params.reference)
     )
     lam = graph_lib.lambda_min(params.graph)
     delta0 = math.sqrt(scenario.num_robots) * accel

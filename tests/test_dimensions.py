@@ -337,19 +337,39 @@ def test_nd_region_shapes_and_their_errors():
     np.testing.assert_allclose(f, [[5.0 - 2.0]])
 
 
-def test_the_paper_scalar_reference_is_the_per_axis_one():
-    paper = rr.preset("paper")
-    explicit = paper.replace(
-        **{
-            "region.reference.speed": [1.0, 0.0],
-            "region.reference.amplitude": [0.0, 1.0],
-            "region.reference.omega": [1.0, 1.0],
-            "region.reference.phase": [0.0, 0.0],
-        }
-    )
-    a, b = paper.params().reference, explicit.params().reference
-    for field in ("speed", "amplitude", "omega", "phase", "offset"):
-        np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_the_paper_form_of_the_reference_is_the_per_axis_one(dim):
+    """Numbers (the paper's form, its own static kind: one sine per member) and the same
+    reference written per axis give the same x_0, ẋ_0, ẍ_0."""
+    from regionreach_jax.scenario import reference_kind, reference_numbers
+
+    paper_form = {
+        "kind": "sine",
+        "speed": 1.3,
+        "amplitude": 0.7,
+        "omega": 2.0,
+        "phase": 0.4,
+        "offset": [0.5] * dim,
+    }
+    axis = 1 if dim > 1 else 0
+    per_axis = paper_form | {
+        "speed": [1.3] + [0.0] * (dim - 1),
+        "amplitude": [0.7 if c == axis else 0.0 for c in range(dim)],
+        "omega": [2.0] * dim,
+        "phase": [0.4] * dim,
+    }
+    assert reference_kind(paper_form) == "sine" and reference_kind(per_axis) == "sine_axes"
+
+    def params(reference):
+        numbers = reference_numbers(reference, dim)
+        return regions.ReferenceParams(**{k: jnp.asarray(v, jnp.float64) for k, v in numbers.items()})
+
+    for t in (0.0, 0.37, 2.5):
+        a = regions.reference_state("sine", params(paper_form), t)
+        b = regions.reference_state("sine_axes", params(per_axis), t)
+        for left, right in zip(a, b):
+            assert left.shape == (dim,)
+            np.testing.assert_allclose(left, right, rtol=1e-15, atol=1e-15)
 
 
 def test_the_3d_user_model_files_sweep_and_tune(monkeypatch):

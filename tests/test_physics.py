@@ -124,10 +124,10 @@ def test_indicator_is_zero_on_the_boundary():
 def test_reference_derivatives_exact():
     """The paper's form (speed on axis 0, the sine on axis 1) and a 3-D helix, per axis."""
     ref = regions.ReferenceParams(
-        speed=jnp.array([1.5, 0.0]),
-        amplitude=jnp.array([0.0, 0.7]),
-        omega=jnp.array([2.0, 2.0]),
-        phase=jnp.zeros(2),
+        speed=jnp.array(1.5),
+        amplitude=jnp.array(0.7),
+        omega=jnp.array(2.0),
+        phase=jnp.array(0.0),
         offset=jnp.array([1.0, -1.0]),
     )
     t = 0.8
@@ -145,7 +145,7 @@ def test_reference_derivatives_exact():
         phase=jnp.array([np.pi / 2, 0.0, 0.0]),
         offset=jnp.zeros(3),
     )
-    x0, xd0, xdd0 = regions.reference_state("sine", helix, t)
+    x0, xd0, xdd0 = regions.reference_state("sine_axes", helix, t)
     np.testing.assert_allclose(x0, [2 * np.cos(1.5 * t), 2 * np.sin(1.5 * t), 0.3 * t], atol=1e-15)
     np.testing.assert_allclose(xd0, [-3 * np.sin(1.5 * t), 3 * np.cos(1.5 * t), 0.3], atol=1e-15)
     np.testing.assert_allclose(xdd0, [-4.5 * np.cos(1.5 * t), -4.5 * np.sin(1.5 * t), 0.0], atol=1e-15)
