@@ -118,10 +118,9 @@ def _child(args_list: list[str], python: str = sys.executable) -> dict | None:
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="float64", dim=2):
-    import numpy as np
-
-    pts = [
+def _points(rows, interactions, dtype, dim, lo=0, hi=math.inf):
+    """``(N, us_per_step)`` of the rows of one case, sorted by N."""
+    return sorted(
         (r["N"], r["us_per_step"])
         for r in rows
         if r
@@ -129,7 +128,13 @@ def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="
         and r["dtype"] == dtype
         and r.get("dim", 2) == dim
         and lo <= r["N"] <= hi
-    ]
+    )
+
+
+def fit_exponent(rows, lo=4096, hi=131072, interactions="neighbor-list", dtype="float64", dim=2):
+    import numpy as np
+
+    pts = _points(rows, interactions, dtype, dim, lo, hi)
     if len(pts) < 2:
         return None
     n, t = np.log(np.array(pts, float)).T
@@ -146,14 +151,7 @@ def plot(rows, path, exponents):
     for dim in sorted({r.get("dim", 2) for r in rows if r}):
         for interactions, marker in (("all-pairs", "s"), ("neighbor-list", "o")):
             for dtype, ls in (("float64", "-"), ("float32", "--")):
-                pts = sorted(
-                    (r["N"], r["us_per_step"])
-                    for r in rows
-                    if r
-                    and r["interactions"] == interactions
-                    and r["dtype"] == dtype
-                    and r.get("dim", 2) == dim
-                )
+                pts = _points(rows, interactions, dtype, dim)
                 if pts:
                     style = {"marker": marker, "ls": ls, "alpha": 1.0 if dim == 2 else 0.7}
                     ax.loglog(*zip(*pts), **style, label=f"{dim}-D, {interactions}, {dtype}")

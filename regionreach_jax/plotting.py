@@ -136,6 +136,15 @@ def _velocity_panel(ax, t, v, vel, dim, paths, colors, result, label):
         )
 
 
+def _finish(fig, result, title, path):
+    """The figure's heading, then the file (closed once written)."""
+    fig.suptitle(_heading(result, title))
+    if path is not None:
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+    return fig
+
+
 def _heading(result, title):
     event = result.event
     return title or f"{result.scenario.name}: " + (
@@ -218,11 +227,7 @@ def _fig1_any_dimension(result, path, title):
         ax = fig.add_subplot(grid[1, k * width : (k + 1) * width])
         label = f"({chr(ord('c') + k)}) {_axis_name(k)} velocities"
         _velocity_panel(ax, t, v, vel, k, paths, colors, result, label)
-    fig.suptitle(_heading(result, title))
-    if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _finish(fig, result, title, path)
 
 
 def fig1(result, path=None, title=None):
@@ -277,11 +282,7 @@ def fig1(result, path=None, title=None):
     _, vel = reference_along(result.scenario, t)
     for ax, dim, label in ((axes[1, 0], 0, "(c) x velocities"), (axes[1, 1], 1, "(d) y velocities")):
         _velocity_panel(ax, t, v, vel, dim, paths, colors, result, label)
-    fig.suptitle(_heading(result, title))
-    if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _finish(fig, result, title, path)
 
 
 def diagnostics(result, tau, path=None):

@@ -34,6 +34,15 @@ import numpy as np
 
 from . import graph as graph_lib
 
+STABILIZING = {
+    "estimator_kappa": 300.0,
+    "coupling": "none",
+    "gain_law": "frozen",
+    "region_margin": 0.35,
+    "repulsion_range": 0.7,
+}
+"""``paper-stabilized``'s modifications, which both swarm presets use (the literal model escapes)."""
+
 
 def _check(num_robots, jitter, spacing, r):
     if not isinstance(num_robots, int) or num_robots < 2:
@@ -74,7 +83,7 @@ def swarm_data(
     t_final: float = 5.0,
 ) -> dict:
     """Scenario data (the dict ``Scenario.from_dict`` takes) of the swarm preset."""
-    r, R, repulsion = 0.1, 0.5, 0.7  # R_c = 0.7, as in paper-stabilized
+    r, R, repulsion = 0.1, 0.5, STABILIZING["repulsion_range"]  # R_c = 0.7, as in paper-stabilized
     spacing = float(spacing if spacing is not None else 1.2 * repulsion)
     _check(num_robots, jitter, spacing, r)
     rng = np.random.default_rng(seed)
@@ -92,26 +101,11 @@ def swarm_data(
         "estimator": {"z0": [0.25 * radius, 0.0], "w0": [1.0, 1.0]},
         "region": {"radius": radius, "reference": {"offset": [0.25 * radius, 0.0]}},
         "collision": {"r": r, "R": R},
-        "modifications": {
-            "estimator_kappa": 300.0,
-            "coupling": "none",
-            "gain_law": "frozen",
-            "region_margin": 0.35,
-            "repulsion_range": repulsion,
-        },
+        "modifications": dict(STABILIZING),
         # f = |Δ|² − ρ² grows like ρ² (paper's unnormalised circle), so l_1 = 0.5 / ρ³ keeps the
         # attraction of a robot 1.5 ρ from the centre near 2 (the paper's: about 4 at t = 0).
         "gains": {"K": [10.0, 10.0], "Gamma": [10.0, 10.0, 10.0, 10.0], "l": [0.5 / radius**3]},
     }
-
-
-STABILIZING = {
-    "estimator_kappa": 300.0,
-    "coupling": "none",
-    "gain_law": "frozen",
-    "region_margin": 0.35,
-    "repulsion_range": 0.7,
-}
 
 
 def swarm3d_data(
