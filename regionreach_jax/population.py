@@ -551,10 +551,13 @@ def guarded_step(engine, update, point, lr_scale, frozen):
     trial = _choose(~frozen, _moved(u, updates, jnp.asarray(lr_scale, dtype)), u)
     t_values, t_terms, t_grads = engine(trial, frozen)
     ok = _finite_members(t_values, t_grads) | frozen
-    u, opt_state = _choose(ok, trial, u), _choose(ok, new_state, opt_state)
-    values = np.where(ok, t_values, values)
-    terms = {k: np.where(ok, t_terms[k], terms[k]) for k in terms}
-    grads = {k: np.where(ok, np.asarray(t_grads[k]), np.asarray(grads[k])) for k in grads}
+    # A frozen member's rollout is skipped (its lanes report a run of length 0), so it keeps
+    # the loss, terms and point it was frozen with.
+    moved = ok & ~frozen
+    u, opt_state = _choose(moved, trial, u), _choose(moved, new_state, opt_state)
+    values = np.where(moved, t_values, values)
+    terms = {k: np.where(moved, t_terms[k], terms[k]) for k in terms}
+    grads = {k: np.where(moved, np.asarray(t_grads[k]), np.asarray(grads[k])) for k in grads}
     return (u, opt_state, values, terms, grads), np.where(ok, lr_scale, 0.5 * lr_scale), ok
 
 

@@ -159,6 +159,18 @@ def test_the_guard_sends_a_non_finite_step_back_and_halves_only_that_members_ste
     assert np.allclose(point[0]["x"], [-1.0, 1.0])  # member 0 went back, member 1 moved
     point, lr_scale, ok = pop.guarded_step(engine, update, point, lr_scale, frozen)
     assert ok.tolist() == [True, True] and np.isclose(point[0]["x"][0], 0.5)  # half the step
+
+    # A frozen member keeps the loss it was frozen with, not what the engine reports for its
+    # skipped rollout (the loss of a run of length 0), so it stays ranked where it was.
+    def skipping(u, frozen):
+        values, terms, grads = engine(u, frozen)
+        return np.where(frozen, 276.0, values), terms, grads
+
+    frozen = np.array([False, True])
+    held = (point[0], point[1], np.array([0.25, 0.0]), {}, point[4])
+    after, _, ok = pop.guarded_step(skipping, update, held, lr_scale, frozen)
+    assert bool(ok[1]) and after[2][1] == 0.0  # not the 276 of its skipped rollout
+    assert float(after[0]["x"][1]) == float(point[0]["x"][1])  # and it did not move
     with pytest.raises(FloatingPointError, match=r"members \[0\]: the starting point"):
         start_values, _, start_grads = engine({"x": jnp.asarray([2.0, 0.0])}, frozen)
         pop.check_start(start_values, start_grads, frozen)
