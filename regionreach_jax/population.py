@@ -469,7 +469,9 @@ def tune_population(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=steps, initial=step, desc=f"tune {size} members", unit="step")
-    values, terms, grads = engine(u, frozen)
+    # Every member once, the frozen ones of a resumed run included: a frozen member's rollout
+    # is skipped, and it must start from its real loss (0), not from a skipped run's.
+    values, terms, grads = engine(u, np.zeros_like(frozen))
     check_start(values, grads, frozen)
     if not history:
         history += _rows(0, values, terms, to_values(spec, u), grads, lr_scale, np.zeros(size), frozen)
