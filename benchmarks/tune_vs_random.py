@@ -11,7 +11,11 @@ each method in a fresh process (so none inherits another's compiled programs):
   them (ranked by their claims) descending the loss for the other half;
 - **(d) cma-es**: CMA-ES (pycma, ``pip install cma``; not a dependency of the package) on
   the batched forward claims loss, ``--popsize`` members a generation, until the budget or
-  a loss of 0.
+  a loss of 0: the independent reference for
+- **(e) tuner**: the tuner's default, ``regionreach tune`` with its own CMA-ES search
+  (``regionreach_jax.cmaes``, 32 members a generation) until the budget or the tune file's
+  ``stop_when_met`` members at loss 0, then the gradient refinement of its best
+  ``--members`` in what is left of the budget.
 
 For each: whether some member meets all four Fig. 1 claims at the tune horizon, and whether
 the chosen member (the best claim-meeting one, else the lowest loss) still meets them when
@@ -116,16 +120,21 @@ def _descend(spec, starts, budget_s, t0, method, extra_rollouts=0) -> dict:
     result = pop.tune_population(
         spec, starts=starts, steps=10**6, budget_s=budget_s, dtype=DTYPE, finish=False
     )
+    return _outcome(spec, result, t0, method, extra_rollouts)
+
+
+def _outcome(spec, result, t0, method, extra_rollouts=0) -> dict:
     wall = time.perf_counter() - t0
     steps = max(row["step"] for row in result.history)
     size = len(result.losses)
+    descended = np.isfinite(result.history[0]["grad_norm"])  # NaN: the search left nothing to descend
     claims = pop.evaluate(spec, result.final, DTYPE)
     met = [m for m, c in enumerate(claims) if c["met"]]
     chosen = min(met or range(size), key=lambda m: (result.losses[m], m))
     return {
         "method": method,
         "wall_s": wall,
-        "rollouts": extra_rollouts + size * (steps + 1),
+        "rollouts": extra_rollouts + size * (steps + int(descended)),
         "steps": steps,
         "best_loss": float(np.min(result.losses)),
         "met_claims": bool(met),
@@ -152,17 +161,15 @@ def screen_refine(spec, budget_s, members, chunk, seed=2000) -> dict:
     return _descend(spec, _values_of_rows(spec, ranked), remaining, t0, "screen+refine", rollouts)
 
 
-def _flat(spec, u: dict) -> np.ndarray:
-    """Unconstrained values by key (member axis last) as ``[P, D]``, one column per entry."""
-    columns = [
-        np.asarray(u[p.key])[i] if i is not None else np.asarray(u[p.key]) for _, p, i in pop.entries(spec)
-    ]
-    return np.stack(columns, axis=-1)
-
-
-def _unflat(spec, x: np.ndarray, dtype) -> dict:
-    columns = {column: x[:, j] for j, (column, _, _) in enumerate(pop.entries(spec))}
-    return {k: jnp.asarray(v, dtype) for k, v in pop._assemble(spec, columns).items()}
+def tuner(spec, budget_s, members) -> dict:
+    """(e) the tuner's default: ``regionreach tune`` with its CMA-ES search (as many
+    rollouts as the budget allows, the tune file's ``stop_when_met``), then the gradient
+    refinement of its best ``members`` in what is left of the budget."""
+    t0 = time.perf_counter()
+    population = tune_lib.dataclasses.replace(spec.population, search="cma-es", top=members, screen=10**7)
+    spec = tune_lib.dataclasses.replace(spec, population=population)
+    result = pop.tune(spec, steps=10**6, budget_s=budget_s, dtype=DTYPE, finish=False)
+    return _outcome(spec, result, t0, "tuner", result.search["rollouts"]) | {"search": result.search}
 
 
 def cma_es(spec, budget_s, popsize, seed=3000) -> dict:
@@ -172,29 +179,21 @@ def cma_es(spec, budget_s, popsize, seed=3000) -> dict:
     import cma
 
     t0 = time.perf_counter()
-    start = _flat(spec, pop.to_unconstrained(spec, pop.single_start(spec), DTYPE))[0]
-    widths = []
-    for _, parameter, _ in pop.entries(spec):
-        if parameter.range is None and parameter.bounds is not None:
-            widths.append(4.0)  # drawn over its bounds: a logit coordinate, whose ends are infinite
-            continue
-        lo, hi = (parameter.to_unconstrained(v) for v in parameter.draw_range())
-        widths.append(abs(float(hi) - float(lo)))
-    strategy = cma.CMAEvolutionStrategy(
-        start, 0.25, {"popsize": popsize, "seed": seed, "CMA_stds": widths, "verbose": -9}
-    )
+    start = pop.flat_points(spec, pop.to_unconstrained(spec, pop.single_start(spec), DTYPE))[0]
+    options = {"popsize": popsize, "seed": seed, "CMA_stds": pop._spreads(spec), "verbose": -9}
+    strategy = cma.CMAEvolutionStrategy(start, pop.SEARCH_SIGMA, options)
     engine = pop.Engine(spec, popsize, DTYPE)
     best_x, best_loss, generations = start, np.inf, 0
     while time.perf_counter() - t0 < budget_s and best_loss > 0:
         xs = np.asarray(strategy.ask())
-        losses, _, _ = engine(_unflat(spec, xs, DTYPE), gradient=False)
+        losses, _, _ = engine(pop.from_points(spec, xs, DTYPE), gradient=False)
         losses = np.where(np.isfinite(losses), losses, 1e12)  # a stopped member ranks last
         strategy.tell(list(xs), losses.tolist())
         generations += 1
         if losses.min() < best_loss:
             best_loss, best_x = float(losses.min()), xs[int(np.argmin(losses))]
     wall = time.perf_counter() - t0
-    values = pop.to_values(spec, _unflat(spec, best_x[None], DTYPE))
+    values = pop.to_values(spec, pop.from_points(spec, best_x[None], DTYPE))
     (claims,) = pop.evaluate(spec, values, DTYPE)
     return {
         "method": "cma-es",
@@ -219,8 +218,8 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--methods",
         nargs="+",
-        default=["random", "gradient", "screen+refine", "cma-es"],
-        choices=["random", "gradient", "screen+refine", "cma-es"],
+        default=["random", "gradient", "screen+refine", "cma-es", "tuner"],
+        choices=["random", "gradient", "screen+refine", "cma-es", "tuner"],
     )
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # child process: METHOD BUDGET
@@ -236,6 +235,8 @@ def main(argv=None) -> dict:
             row = gradient(spec, budget, args.members)
         elif method == "cma-es":
             row = cma_es(spec, budget, args.popsize)
+        elif method == "tuner":
+            row = tuner(spec, budget, args.members)
         else:
             row = screen_refine(spec, budget, args.members, args.chunk)
         print(json.dumps(row))

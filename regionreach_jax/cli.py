@@ -207,12 +207,12 @@ def cmd_tune(args) -> int:
 
     spec = tune_lib.load_tune(args.file)
     options = {"steps": args.steps, "dtype": dtype, "progress": not args.quiet}
-    result = population.tune(spec, args.out, screen=args.screen, **options)
+    result = population.tune(spec, args.out, screen=args.screen, search=args.search, **options)
     print("\n".join(population.summary_lines(result)))
     print(
         f"wrote {args.out}/: history.csv, population.csv, tuned.toml, final_metrics.json, "
         "tune_summary.json, loss_curve.png, before_after.png, checkpoint.npz"
-        + (", screen/" if (pathlib.Path(args.out) / "screen").exists() else "")
+        + "".join(f", {d}/" for d in ("search", "screen") if (pathlib.Path(args.out) / d).exists())
     )
     return 0
 
@@ -346,7 +346,9 @@ def build_parser() -> argparse.ArgumentParser:
     ps.add_argument("--y", required=True, help="axis on y")
     ps.add_argument("--metric", default="final_max_velocity_error", help="metric to colour by")
     ps.set_defaults(func=cmd_plot_sweep)
-    tu = sub.add_parser("tune", help="tune gains by gradient descent through the rollout (resumable)")
+    tu = sub.add_parser(
+        "tune", help="tune gains: a CMA-ES search, then gradient descent through the rollout (resumable)"
+    )
     tu.add_argument("file", help="tune file (.toml)")
     tu.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
     tu.add_argument("--steps", type=int, help="optimiser steps (default: the file's optimizer.steps)")
@@ -354,7 +356,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--screen",
         type=int,
         metavar="N",
-        help="first a random sweep of N members over the parameters' ranges, then refine its top k",
+        help="first a search of N rollouts (population.search), then refine its top k by gradients",
+    )
+    tu.add_argument(
+        "--search",
+        choices=["cma-es", "random"],
+        help="the search before the refinement (default: the file's population.search, else cma-es)",
     )
     _add_run_options(tu)
     tu.set_defaults(func=cmd_tune)

@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import ensemble, metrics
+from . import cmaes, ensemble, metrics
 from . import members as members_lib
 from . import sweeps as sweep_lib
 from .controller import Config, Params
@@ -114,6 +114,21 @@ def draw(spec: TuneSpec, size: int, seed: int) -> dict:
         drawn[0] = value[index] if index is not None else value
         columns[column] = drawn
     return _assemble(spec, columns)
+
+
+def flat_points(spec: TuneSpec, u: dict) -> np.ndarray:
+    """Unconstrained values by key (member axis last) as points ``[P, D]``, one coordinate
+    per entry (:func:`entries`' order): the search's coordinates."""
+    columns = [
+        np.asarray(u[p.key])[i] if i is not None else np.asarray(u[p.key]) for _, p, i in entries(spec)
+    ]
+    return np.stack(columns, axis=-1)
+
+
+def from_points(spec: TuneSpec, points: np.ndarray, dtype) -> dict:
+    """The inverse of :func:`flat_points`."""
+    columns = {column: points[:, j] for j, (column, _, _) in enumerate(entries(spec))}
+    return {k: jnp.asarray(v, dtype) for k, v in _assemble(spec, columns).items()}
 
 
 # ----------------------------------------------------------------------------- ranking
@@ -382,6 +397,7 @@ class TuneResult:
     tuned_scenario: object = None
     summary: dict | None = None
     holdout: dict | None = None
+    search: dict | None = None  # how a search chose the starts (``cma-es``), if one did
 
 
 def _row(step, member, value, terms, values, grad_norm, lr_scale, rejected, frozen) -> dict:
@@ -420,6 +436,8 @@ def tune_population(
     max_steps: int | None = None,
     finish: bool = True,
     budget_s: float | None = None,
+    known: tuple | None = None,
+    origin: dict | None = None,
 ) -> TuneResult:
     """Descend every member of a population at once (see the module docstring).
 
@@ -429,7 +447,9 @@ def tune_population(
     file, the base scenario and the starts; ``history.csv``) and a rerun resumes to the
     identical history; a checkpoint of another tune is refused. ``max_steps`` stops after
     that many new steps (to test resumption); ``budget_s`` stops once that much wall time
-    has passed (benchmarks).
+    has passed (benchmarks). ``known = (losses, terms)``: the starts' losses, already
+    rolled out by a search; when they meet ``stop_when_met`` (or the budget is spent) no
+    gradient is computed. ``origin``: how the starts were chosen (the summary's ``search``).
     At the end (``finish``): ``population.csv``, ``tuned.toml`` (the best member),
     ``tune_summary.json``, ``final_metrics.json``, ``loss_curve.png``, ``before_after.png``.
     """
@@ -471,8 +491,16 @@ def tune_population(
         bar = tqdm(total=steps, initial=step, desc=f"tune {size} members", unit="step")
     # Every member once, the frozen ones of a resumed run included: a frozen member's rollout
     # is skipped, and it must start from its real loss (0), not from a skipped run's.
-    values, terms, grads = engine(u, np.zeros_like(frozen))
-    check_start(values, grads, frozen)
+    settled = None  # the starts' known losses, when there is nothing to descend
+    if known is not None and not history:
+        spent = budget_s is not None and time.perf_counter() - clock0 > budget_s
+        if spent or (stop_when_met and int(np.sum(np.asarray(known[0]) <= 0.0)) >= stop_when_met):
+            settled = (np.asarray(known[0]), dict(known[1]))
+    if settled is None:
+        values, terms, grads = engine(u, np.zeros_like(frozen))
+        check_start(values, grads, frozen)
+    else:
+        (values, terms), grads = settled, None
     if not history:
         history += _rows(0, values, terms, to_values(spec, u), grads, lr_scale, np.zeros(size), frozen)
     new_steps = 0
@@ -503,7 +531,7 @@ def tune_population(
         _write_history(history, out / "history.csv")
     final = to_values(spec, u)
     best = int(np.argmin(values))
-    result = TuneResult(history, starts, final, values, best)
+    result = TuneResult(history, starts, final, values, best, search=origin)
     if max_steps is not None and step < steps and new_steps >= max_steps:
         return result  # interrupted on purpose: the checkpoint holds the state
     if spec.holdout:  # the same members on initial conditions they were not tuned on
@@ -574,7 +602,7 @@ def _choose(mask, new, old):
 
 
 def _rows(step, values, terms, member_vals, grads, lr_scale, rejected, frozen) -> list[dict]:
-    norms = _member_norms(grads)
+    norms = np.full(len(values), np.nan) if grads is None else _member_norms(grads)  # None: not computed
     return [
         _row(step, m, values[m], terms, member_vals, norms[m], lr_scale[m], rejected[m], frozen[m])
         for m in range(len(values))
@@ -606,6 +634,8 @@ def _finish(spec: TuneSpec, result: TuneResult, out, dtype):
         "claims": {c.text: bool(c.held) for c in fig1_claims(scenario, after.metrics)},
         "steps": max(row["step"] for row in result.history),
     }
+    if result.search:
+        result.summary["search"] = result.search
     if result.holdout:
         result.summary["holdout"] = {
             "seeds": result.holdout["seeds"],
@@ -657,7 +687,7 @@ def _read_history(path: pathlib.Path) -> list[dict]:
         return []
     with path.open() as fh:
         rows = list(csv.DictReader(fh))
-    ints, bools = ("step", "member", "rejected"), ("completed", "frozen")
+    ints, bools = ("step", "generation", "member", "rejected"), ("completed", "frozen")
     return [
         {k: int(v) if k in ints else (v == "True") if k in bools else float(v) for k, v in row.items()}
         for row in rows
@@ -704,30 +734,214 @@ def screen(
     return out / "results.csv"
 
 
+SEARCH_SIGMA = 0.25
+"""CMA-ES's first spread, as a fraction of each entry's draw range (its width in unconstrained
+coordinates; 4 for a logit coordinate drawn over its bounds, whose ends are infinite)."""
+
+
+def _spreads(spec: TuneSpec) -> np.ndarray:
+    widths = []
+    for _, parameter, _ in entries(spec):
+        if parameter.range is None and parameter.bounds is not None:
+            widths.append(4.0)
+            continue
+        lo, hi = (parameter.to_unconstrained(v) for v in parameter.draw_range())
+        widths.append(abs(float(hi) - float(lo)))
+    return np.asarray(widths)
+
+
+def cma_search(
+    spec: TuneSpec,
+    rollouts: int,
+    out_dir=None,
+    *,
+    popsize: int = 32,
+    seed: int = 0,
+    dtype=None,
+    enough: int = 1,
+    budget_s: float | None = None,
+    progress: bool = False,
+) -> dict:
+    """CMA-ES (:mod:`cmaes`) on the forward claims loss, in the tune file's unconstrained
+    coordinates, from the file's start: one generation of ``popsize`` members is one batched
+    forward rollout (:class:`Engine`, no gradient), for at most ``rollouts`` members, until
+    ``enough`` members have loss 0 or ``budget_s`` has passed.
+
+    With ``out_dir`` the search saves its state after every generation (``checkpoint.npz``,
+    ``history.csv``: a row per member) and a rerun resumes it to the identical history.
+    Returns every member it rolled out: ``{"points" [K, D], "losses" [K], "terms" {[K]},
+    "generations", "sigma"}``."""
+    import time
+
+    clock0 = time.perf_counter()
+    dtype = jnp.dtype(dtype or jnp.result_type(float))
+    start = flat_points(spec, to_unconstrained(spec, single_start(spec), dtype))[0]
+    state = cmaes.init(start, _spreads(spec), sigma=SEARCH_SIGMA, popsize=popsize, seed=seed)
+    stamp = fingerprint(spec, {"start": start, "popsize": np.array([popsize]), "seed": np.array([seed])})
+    points, losses, terms, history = np.zeros((0, start.size)), np.zeros(0), {}, []
+    out = pathlib.Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        if (out / "checkpoint.npz").exists():
+            state, points, losses, terms = _load_search(out / "checkpoint.npz", stamp)
+            history = [r for r in _read_history(out / "history.csv") if r["generation"] < state.generation]
+    generations = -(-rollouts // popsize)
+    engine = Engine(spec, popsize, dtype, seeds=training_seeds(spec))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(
+            total=generations, initial=state.generation, desc=f"cma-es {popsize} a generation", unit="gen"
+        )
+    while state.generation < generations and int(np.sum(losses <= 0.0)) < enough:
+        if budget_s is not None and time.perf_counter() - clock0 > budget_s:
+            break
+        trial = cmaes.ask(state)
+        t_losses, t_terms, _ = engine(from_points(spec, trial, dtype), gradient=False)
+        history += _search_rows(spec, state, trial, t_losses, t_terms, dtype)
+        state = cmaes.tell(state, trial, t_losses)
+        points, losses = np.concatenate([points, trial]), np.concatenate([losses, t_losses])
+        terms = {k: np.concatenate([terms.get(k, np.zeros(0)), np.asarray(v)]) for k, v in t_terms.items()}
+        if out is not None:
+            _save_search(out / "checkpoint.npz", stamp, state, points, losses, terms)
+            _write_history(history, out / "history.csv")
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"best {np.min(losses):.4g}, {int(np.sum(losses <= 0))} meet")
+    if bar is not None:
+        bar.close()
+    return {
+        "points": points,
+        "losses": losses,
+        "terms": terms,
+        "generations": state.generation,
+        "sigma": state.sigma,
+    }
+
+
+def _search_rows(spec, state, trial, losses, terms, dtype) -> list[dict]:
+    values = to_values(spec, from_points(spec, trial, dtype))
+    rows = []
+    for m in range(len(losses)):
+        row = {"generation": state.generation, "member": m, "loss": float(losses[m])}
+        row |= {name: float(v[m]) for name, v in terms.items() if name != "completed"}
+        row["completed"] = bool(terms["completed"][m] >= 0.5)
+        for key, v in member_values(values, m).items():
+            row |= {f"{key}[{i}]": x for i, x in enumerate(v)} if isinstance(v, list) else {key: v}
+        rows.append(row | {"sigma": state.sigma})
+    return rows
+
+
+def _save_search(path: pathlib.Path, stamp, state, points, losses, terms):
+    tmp = path.with_suffix(".tmp.npz")
+    arrays = {f"state_{k}": v for k, v in state.to_arrays().items()}
+    arrays |= {f"terms_{k}": v for k, v in terms.items()}
+    np.savez(tmp, points=points, losses=losses, meta=json.dumps({"fingerprint": stamp}), **arrays)
+    tmp.replace(path)
+
+
+def _load_search(path: pathlib.Path, stamp):
+    with np.load(path) as data:
+        if json.loads(str(data["meta"])).get("fingerprint") != stamp:
+            raise ValueError(
+                f"{path}: this search belongs to another tune (a different tune file, base scenario, "
+                "popsize or seed); use another --out folder, or delete it to start over"
+            )
+        state = cmaes.State.from_arrays({k[6:]: data[k] for k in data.files if k.startswith("state_")})
+        terms = {k[6:]: np.array(data[k]) for k in data.files if k.startswith("terms_")}
+        return state, np.array(data["points"]), np.array(data["losses"]), terms
+
+
+def from_search(spec: TuneSpec, found: dict, top: int, dtype) -> tuple[dict, tuple]:
+    """The ``top`` lowest-loss members a search rolled out (ties: the earlier first), as
+    starting values, with their ``(losses, terms)``."""
+    if top > len(found["losses"]):
+        raise ValueError(
+            f"population.top: {top} is more than the {len(found['losses'])} members the search rolled out"
+        )
+    losses = np.where(np.isfinite(found["losses"]), found["losses"], np.inf)
+    order = np.argsort(losses, kind="stable")[:top]
+    starts = to_values(spec, from_points(spec, found["points"][order], dtype))
+    return starts, (found["losses"][order], {k: v[order] for k, v in found["terms"].items()})
+
+
 def screen_then_refine(
-    spec: TuneSpec, out_dir=None, *, members: int, dtype=None, progress=False, **kwargs
+    spec: TuneSpec,
+    out_dir=None,
+    *,
+    members: int,
+    dtype=None,
+    progress=False,
+    search: str | None = None,
+    budget_s: float | None = None,
+    **kwargs,
 ) -> TuneResult:
-    """``regionreach tune FILE --screen N``: a random sweep of ``members`` over the
-    parameters' ranges (resumable, in ``OUT/screen``), then the gradient refinement of its
-    ``population.top`` best members (ranked by ``population.rank_by``)."""
+    """``regionreach tune FILE --screen N``: a search of ``members`` rollouts, then the
+    gradient refinement of its ``population.top`` best members.
+
+    ``search`` (default ``population.search``): ``cma-es`` (:func:`cma_search`, in
+    ``OUT/search``; it stops once the refinement has nothing left to do: ``top`` members,
+    or ``stop_when_met`` of them, with loss 0), or ``random`` (a random sweep over the
+    parameters' ranges in ``OUT/screen``, ranked by ``population.rank_by``). Both resume.
+    ``budget_s`` bounds the search and the refinement together."""
+    import time
+
+    clock0 = time.perf_counter()
     population = spec.population or Population()
+    search = search or population.search
+    if search not in SEARCHES:
+        raise ValueError(f"--search {search!r}: expected one of {', '.join(SEARCHES)}")
     if members < population.top:
         raise ValueError(
             f"--screen {members}: too few members to pick the top {population.top} from "
             f"(population.top); screen at least {population.top}"
         )
     out = pathlib.Path(out_dir) if out_dir is not None else None
-    screen_dir = out / "screen" if out is not None else pathlib.Path(tempfile.mkdtemp(prefix="screen"))
-    table = screen(spec, members, screen_dir, seed=population.seed, dtype=dtype, progress=progress)
-    starts = from_results(spec, table, population.top, population.rank_by)
+    known = origin = None
+    if search == "cma-es":
+        dtype = jnp.dtype(dtype or jnp.result_type(float))
+        enough = min(population.top, population.stop_when_met or population.top)
+        found = cma_search(
+            spec,
+            members,
+            out / "search" if out is not None else None,
+            popsize=population.popsize,
+            seed=population.seed,
+            dtype=dtype,
+            enough=enough,
+            budget_s=budget_s,
+            progress=progress,
+        )
+        starts, known = from_search(spec, found, population.top, dtype)
+        origin = {
+            "method": "cma-es",
+            "rollouts": len(found["losses"]),
+            "generations": found["generations"],
+            "popsize": population.popsize,
+            "best_loss": float(np.min(found["losses"])),
+            "members_with_loss_0": int(np.sum(found["losses"] <= 0.0)),
+        }
+    else:
+        screen_dir = out / "screen" if out is not None else pathlib.Path(tempfile.mkdtemp(prefix="screen"))
+        table = screen(spec, members, screen_dir, seed=population.seed, dtype=dtype, progress=progress)
+        starts = from_results(spec, table, population.top, population.rank_by)
+    if budget_s is not None:
+        budget_s -= time.perf_counter() - clock0
     return tune_population(
         dataclasses.replace(spec, population=population),
         out,
         starts=starts,
         dtype=dtype,
         progress=progress,
+        budget_s=budget_s,
+        known=known,
+        origin=origin,
         **kwargs,
     )
+
+
+SEARCHES = ("cma-es", "random")
 
 
 def summary_lines(result: TuneResult) -> list[str]:
@@ -758,16 +972,21 @@ def summary_lines(result: TuneResult) -> list[str]:
     return lines
 
 
-def tune(spec: TuneSpec, out_dir=None, *, screen: int | None = None, **kwargs) -> TuneResult:
-    """``regionreach tune FILE --out DIR [--screen N]``: the one tuner.
+def tune(
+    spec: TuneSpec, out_dir=None, *, screen: int | None = None, search: str | None = None, **kwargs
+) -> TuneResult:
+    """``regionreach tune FILE --out DIR [--screen N] [--search cma-es|random]``: the one tuner.
 
-    Screen then refine (``--screen N`` or ``population.screen``); or refine the file's
+    Search then refine (``--screen N`` or ``population.screen`` rollouts of the search:
+    CMA-ES by default, see :func:`screen_then_refine`); or refine the file's
     ``[population]`` (draws or ``init_from``); or, without one, the file's own start as a
     population of one. ``kwargs`` go to :func:`tune_population` (``steps``, ``dtype``,
     ``progress``, ``max_steps``, ``finish``, ``budget_s``, ``starts``)."""
     screen = screen if screen is not None else (spec.population.screen if spec.population else 0) or None
     if screen is not None:
-        return screen_then_refine(spec, out_dir, members=screen, **kwargs)
+        return screen_then_refine(spec, out_dir, members=screen, search=search, **kwargs)
+    if search is not None:
+        raise ValueError("--search: a search needs its size (--screen N or population.screen)")
     return tune_population(spec, out_dir, **kwargs)
 
 
@@ -775,6 +994,7 @@ __all__ = [
     "tune",
     "tune_population",
     "screen_then_refine",
+    "cma_search",
     "TuneResult",
     "Engine",
     "evaluate",

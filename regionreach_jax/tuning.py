@@ -430,7 +430,9 @@ class Population:
     rank_by: str = "claims"
     stop_when_met: int = 0
     block_size: int = 8
-    screen: int = 0  # > 0: first a random sweep of this many members, then refine its top
+    screen: int = 0  # > 0: first a search of this many rollouts, then refine its top
+    search: str = "cma-es"  # the search: "cma-es" or "random" (a random sweep)
+    popsize: int = 32  # CMA-ES members a generation (one batched forward rollout)
 
 
 def _parse_population(table: dict, base_dir) -> Population | None:
@@ -457,18 +459,23 @@ def _parse_population(table: dict, base_dir) -> Population | None:
             raise ValueError(f"population.init_from: {init_from!r} has no results.csv (run the sweep first)")
         init_from = str(path)
     numbers = {}
-    for name in ("seed", "top", "stop_when_met", "block_size", "screen"):
+    for name in ("seed", "top", "stop_when_met", "block_size", "screen", "popsize"):
         value = table.get(name, getattr(Population, name))
-        least = 0 if name in ("seed", "stop_when_met", "screen") else 1
+        least = {"seed": 0, "stop_when_met": 0, "screen": 0, "popsize": 4}.get(name, 1)
         if not isinstance(value, int) or isinstance(value, bool) or value < least:
             raise ValueError(f"population.{name}: expected an integer >= {least}, got {value!r}")
         numbers[name] = value
     rank_by = table.get("rank_by", "claims")
     if not isinstance(rank_by, str):
         raise ValueError(f"population.rank_by: expected 'claims' or a results.csv column, got {rank_by!r}")
+    search = table.get("search", Population.search)
+    if search not in ("cma-es", "random"):
+        raise ValueError(f"population.search: expected 'cma-es' or 'random', got {search!r}")
     if sum(bool(x) for x in (init_from, numbers["screen"], size)) > 1:
         raise ValueError("population: give one of size (draws), init_from (a sweep's results) or screen")
-    return Population(size=size if init_from is None else 0, init_from=init_from, rank_by=rank_by, **numbers)
+    return Population(
+        size=size if init_from is None else 0, init_from=init_from, rank_by=rank_by, search=search, **numbers
+    )
 
 
 def _require_table(data, key):

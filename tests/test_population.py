@@ -91,6 +91,14 @@ def test_init_from_takes_the_top_rows_of_a_sweep(tmp_path):
         ({"population": {"size": 4, "top": 0}}, r"population.top: expected an integer >= 1"),
         ({"population": {"size": 4, "colour": 1}}, r"population.colour: unknown key"),
         ({"population": {"size": 0, "init_from": "nowhere"}}, r"has no results.csv"),
+        (
+            {"population": {"size": 0, "screen": 64, "search": "grid"}},
+            r"population.search: expected 'cma-es'",
+        ),
+        (
+            {"population": {"size": 0, "screen": 64, "popsize": 3}},
+            r"population.popsize: expected an integer >= 4",
+        ),
         ({"loss": {"margin_distance": -0.1}}, r"loss.margin_distance: must be >= 0"),
         ({"loss": {"margin_spacing": -1.0}}, r"loss.margin_spacing: must be >= 0"),
         ({"loss": {"kind": "fancy"}}, r"loss.kind: 'fancy' is not one of"),
@@ -124,6 +132,53 @@ def test_bad_starting_tables_get_clear_errors(tmp_path):
     unranged = tune_lib.parse_tune(tune_data(parameters={"gains.beta0": {}}))
     with pytest.raises(ValueError, match=r"parameters.gains.beta0: a population needs a range"):
         pop.draw(unranged, 4, 0)
+
+
+def test_a_cma_es_search_resumes_to_the_identical_history_and_hands_its_best_on(tmp_path):
+    """Two generations, then a rerun asked for three continues the saved search: the same
+    rollouts and rows as three in one go; the refinement starts from its lowest losses."""
+    spec = tune_lib.parse_tune(tune_data(population={"size": 0, "screen": 8, "top": 2, "popsize": 4}))
+    whole = pop.cma_search(spec, 12, tmp_path / "whole", popsize=4, seed=1)
+    pop.cma_search(spec, 8, tmp_path / "resumed", popsize=4, seed=1)
+    resumed = pop.cma_search(spec, 12, tmp_path / "resumed", popsize=4, seed=1)
+    assert whole["generations"] == resumed["generations"] == 3 and len(whole["losses"]) == 12
+    for key in ("points", "losses"):
+        np.testing.assert_array_equal(resumed[key], whole[key])
+    history = (tmp_path / "whole" / "history.csv").read_text()
+    assert (tmp_path / "resumed" / "history.csv").read_text() == history
+    assert history.count("\n") == 13 and history.startswith("generation,member,loss,")
+    with pytest.raises(ValueError, match=r"this search belongs to another tune"):
+        pop.cma_search(spec, 12, tmp_path / "whole", popsize=4, seed=2)
+    starts, (losses, terms) = pop.from_search(spec, whole, 2, jnp.float64)
+    assert losses.tolist() == sorted(whole["losses"])[:2]
+    best = int(np.argmin(whole["losses"]))
+    u_best = pop.from_points(spec, whole["points"][best : best + 1], jnp.float64)
+    for key, value in pop.to_values(spec, u_best).items():
+        np.testing.assert_allclose(starts[key][..., 0], value[..., 0], rtol=1e-12)
+    # The search's coordinates are the tuner's unconstrained values, entry by entry.
+    u = pop.to_unconstrained(spec, starts, jnp.float64)
+    np.testing.assert_array_equal(
+        pop.flat_points(spec, pop.from_points(spec, pop.flat_points(spec, u), jnp.float64)),
+        pop.flat_points(spec, u),
+    )
+    with pytest.raises(ValueError, match=r"population.top: 13 is more than the 12 members the search"):
+        pop.from_search(spec, whole, 13, jnp.float64)
+
+
+def test_a_search_that_met_the_stop_leaves_no_gradient_to_compute():
+    """When the search's best already meet ``stop_when_met``, the refinement takes their
+    known losses and stops: no gradient (its history says NaN), no step."""
+    spec = tune_lib.parse_tune(tune_data(population={"size": 2, "stop_when_met": 2}))
+    starts = pop.draw(spec, 2, 0)
+    terms = {name: np.zeros(2) for name in ("distance", "inside", "spacing", "matching")} | {
+        "completed": np.ones(2)
+    }
+    result = pop.tune_population(spec, starts=starts, known=(np.zeros(2), terms), finish=False)
+    assert [row["step"] for row in result.history] == [0, 0]
+    assert all(np.isnan(row["grad_norm"]) for row in result.history)
+    assert result.losses.tolist() == [0.0, 0.0]
+    with pytest.raises(ValueError, match=r"--search: a search needs its size"):
+        pop.tune(spec, search="cma-es")
 
 
 def test_the_backward_guard_is_per_member():
