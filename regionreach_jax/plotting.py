@@ -9,6 +9,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from .simulation import reference_along  # noqa: E402
 
@@ -420,30 +421,65 @@ def _edges(centers, log):
     return 10**e if log else e
 
 
-def loss_curve(history, path=None):
-    """Tuning loss and its terms against the optimiser step (log scale)."""
+def loss_curve(history, path=None, search=None):
+    """Tuning loss and its terms against the optimiser step (log scale; a loss of 0 sits at
+    the bottom of a linear band). With ``search`` (the search's rows: ``generation``,
+    ``loss``), a panel before it: every member's loss by generation and the best so far."""
     steps = [row["step"] for row in history]
-    fig, ax = plt.subplots(figsize=(8, 4.5))
-    ax.semilogy(steps, [row["loss"] for row in history], color="k", lw=2, label="loss")
+    refined = not search or max(steps) > 0  # a search that met the stop leaves no steps to draw
+    panels = 1 + bool(search and refined)
+    fig, axes = plt.subplots(1, panels, figsize=(8 * panels, 4.5), squeeze=False)
+    if search:
+        ax = axes[0, 0]
+        generations = np.array([row["generation"] for row in search])
+        losses = np.array([row["loss"] for row in search], float)
+        ax.plot(generations, losses, ".", color="0.6", ms=3, label="members")
+        best = [np.nanmin(np.where(generations <= g, losses, np.inf)) for g in np.unique(generations)]
+        ax.plot(np.unique(generations), best, color="k", lw=2, label="best so far")
+        ax.set_xlabel("CMA-ES generation")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_title(f"search: {len(search)} rollouts" + ("" if refined else "; no gradient steps needed"))
+        _loss_axis(ax, losses)
+        if not refined:
+            fig.tight_layout()
+            return _save(fig, path)
+    ax = axes[0, -1]
+    losses = np.array([row["loss"] for row in history], float)
+    ax.plot(steps, losses, color="k", lw=2, marker="o" if len(steps) == 1 else None, label="loss")
     names = ("violation", "velocity", "effort", "safety", "distance", "inside", "spacing", "matching")
     for term in (name for name in names if name in history[0]):
         values = np.array([row[term] for row in history], float)
         if np.any(values > 0):
-            ax.semilogy(steps, np.where(values > 0, values, np.nan), lw=1, label=term)
+            ax.plot(steps, np.where(values > 0, values, np.nan), lw=1, label=term)
     rejected = [row["step"] for row in history if row.get("rejected")]
     for s in rejected:
         ax.axvline(s, color="crimson", lw=0.6, ls=":")
     ax.set_xlabel("optimiser step")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_title(
         "tuning loss" + (f" ({len(rejected)} steps retried after a non-finite loss)" if rejected else "")
     )
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, which="both")
+    _loss_axis(ax, losses)
     fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig, path):
     if path is not None:
         fig.savefig(path, dpi=110)
         plt.close(fig)
     return fig
+
+
+def _loss_axis(ax, losses):
+    finite = losses[np.isfinite(losses) & (losses > 0)]
+    if np.any(losses == 0):  # log above the smallest positive loss, linear down to 0
+        ax.set_yscale("symlog", linthresh=float(finite.min()) if finite.size else 1e-6)
+        ax.set_ylim(bottom=0.0)
+    else:
+        ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
 
 
 def before_after(before, after, path=None):

@@ -634,8 +634,10 @@ def _finish(spec: TuneSpec, result: TuneResult, out, dtype):
         "claims": {c.text: bool(c.held) for c in fig1_claims(scenario, after.metrics)},
         "steps": max(row["step"] for row in result.history),
     }
-    if result.search:
+    if result.search:  # the search's members start from the file: show that start
         result.summary["search"] = result.search
+        result.summary["refined_from"] = result.summary["start"]
+        result.summary["start"] = spec.start_values()
     if result.holdout:
         result.summary["holdout"] = {
             "seeds": result.holdout["seeds"],
@@ -652,7 +654,8 @@ def _finish(spec: TuneSpec, result: TuneResult, out, dtype):
     (out / "tune_summary.json").write_text(json.dumps(result.summary, indent=2) + "\n")
     _write_population(out / "population.csv", spec, result)
     best_history = [row for row in result.history if row["member"] == result.best]
-    plotting.loss_curve(best_history, out / "loss_curve.png")
+    search_rows = _read_history(out / "search" / "history.csv") if result.search else None
+    plotting.loss_curve(best_history, out / "loss_curve.png", search=search_rows)
     plotting.before_after(rerun(spec.base, dtype=dtype), after, out / "before_after.png")
 
 
@@ -926,6 +929,7 @@ def screen_then_refine(
         screen_dir = out / "screen" if out is not None else pathlib.Path(tempfile.mkdtemp(prefix="screen"))
         table = screen(spec, members, screen_dir, seed=population.seed, dtype=dtype, progress=progress)
         starts = from_results(spec, table, population.top, population.rank_by)
+        origin = {"method": "random", "rollouts": members}
     if budget_s is not None:
         budget_s -= time.perf_counter() - clock0
     return tune_population(
@@ -946,9 +950,18 @@ SEARCHES = ("cma-es", "random")
 
 def summary_lines(result: TuneResult) -> list[str]:
     s = result.summary
-    lines = [
-        f"{s['members']} members, {s['steps']} steps: {s['members_meeting_all_claims']} meet all four "
-        "claims at the tune horizon",
+    lines = []
+    if "search" in s:
+        found = s["search"]
+        lines.append(f"search: {found['method']}, {found['rollouts']} rollouts")
+        if found["method"] == "cma-es":
+            lines[-1] += (
+                f" ({found['generations']} generations of {found['popsize']}), best loss "
+                f"{found['best_loss']:.4g}, {found['members_with_loss_0']} with loss 0"
+            )
+    lines += [
+        f"{s['members']} members, {s['steps']} gradient steps: {s['members_meeting_all_claims']} meet all "
+        "four claims at the tune horizon",
         f"best member {s['best_member']}: loss {s['best_loss']:.4g}",
     ]
     for key in s["tuned"]:

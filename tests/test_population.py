@@ -256,7 +256,7 @@ def test_a_killed_batched_tune_resumes_to_the_identical_history(spec, tmp_path, 
     path.write_text(tomli_w.dumps(tune_data()))
     out = tmp_path / "cli"
     assert cli.main(["tune", str(path), "--out", str(out), "--quiet"]) == 0
-    assert "3 members, 3 steps" in capsys.readouterr().out
+    assert "3 members, 3 gradient steps" in capsys.readouterr().out
     summary = json.loads((out / "tune_summary.json").read_text())
     population_rows = list(csv.DictReader((out / "population.csv").open()))
     assert len(population_rows) == 3 and "met_all_claims" in population_rows[0]
