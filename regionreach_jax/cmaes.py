@@ -1,8 +1,10 @@
 """CMA-ES on NumPy arrays: the tuner's search (``population.search = "cma-es"``).
 
 The (μ/μ_w, λ) evolution strategy with cumulative step-size adaptation and rank-one plus
-rank-μ covariance updates, with the default constants of Hansen's tutorial ("The CMA
-Evolution Strategy: A Tutorial", 2016, Table 1). :func:`ask` samples a generation and
+rank-μ covariance updates, the latter active (the worse half of a generation, with
+negative weights, shrinks the covariance along its directions), with the default constants
+of Hansen's tutorial ("The CMA Evolution Strategy: A Tutorial", 2016, Table 1), which are
+also pycma's defaults. :func:`ask` samples a generation and
 :func:`tell` updates the state from its losses; both are pure functions of a small
 :class:`State` of arrays, so a search checkpoints as arrays and resumes bit for bit.
 
@@ -66,15 +68,21 @@ def init(mean, stds, *, sigma: float = 0.25, popsize: int | None = None, seed: i
 
 
 def _constants(n: int, popsize: int):
-    parents = popsize // 2
-    weights = np.log(parents + 0.5) - np.log(np.arange(1, parents + 1))
-    weights /= weights.sum()
-    mu_eff = 1.0 / np.sum(weights**2)
+    """Recombination weights ``[λ]`` (positive for the better half, negative for the rest:
+    the active update) and the learning rates, as in the tutorial's Table 1."""
+    raw = np.log((popsize + 1) / 2) - np.log(np.arange(1, popsize + 1))
+    positive, negative = raw[raw >= 0], raw[raw < 0]
+    mu_eff = positive.sum() ** 2 / np.sum(positive**2)
+    mu_eff_negative = negative.sum() ** 2 / np.sum(negative**2)
     c_sigma = (mu_eff + 2) / (n + mu_eff + 5)
     d_sigma = 1 + 2 * max(0.0, np.sqrt((mu_eff - 1) / (n + 1)) - 1) + c_sigma
     c_cov = (4 + mu_eff / n) / (n + 4 + 2 * mu_eff / n)
     c_one = 2 / ((n + 1.3) ** 2 + mu_eff)
     c_mu = min(1 - c_one, 2 * (mu_eff - 2 + 1 / mu_eff) / ((n + 2) ** 2 + mu_eff))
+    negative_scale = min(
+        1 + c_one / c_mu, 1 + 2 * mu_eff_negative / (mu_eff + 2), (1 - c_one - c_mu) / (n * c_mu)
+    )
+    weights = np.where(raw >= 0, raw / positive.sum(), negative_scale * raw / np.abs(negative).sum())
     chi_n = np.sqrt(n) * (1 - 1 / (4 * n) + 1 / (21 * n**2))  # E|N(0, I)|
     return weights, mu_eff, c_sigma, d_sigma, c_cov, c_one, c_mu, chi_n
 
@@ -101,18 +109,26 @@ def tell(state: State, points, losses) -> State:
     n = state.mean.size
     weights, mu_eff, c_sigma, d_sigma, c_cov, c_one, c_mu, chi_n = _constants(n, state.popsize)
     order = np.argsort(np.where(np.isfinite(losses), losses, np.inf), kind="stable")
-    steps = (points[order[: len(weights)]] - state.mean) / state.sigma  # y_i:λ
-    step = weights @ steps
+    steps = (points[order] - state.mean) / state.sigma  # y_i:λ, best first
+    step = np.maximum(weights, 0.0) @ steps  # y_w: the better half moves the mean
     basis, scales = _factor(state.cov)
-    whitened = basis @ ((basis.T @ step) / scales)  # C^(-1/2) y_w
+
+    def whiten(y):  # C^(-1/2) y
+        return ((y @ basis) / scales) @ basis.T
+
+    whitened = whiten(step)
     path_sigma = (1 - c_sigma) * state.path_sigma + np.sqrt(c_sigma * (2 - c_sigma) * mu_eff) * whitened
     generation = state.generation + 1
     norm = np.linalg.norm(path_sigma) / np.sqrt(1 - (1 - c_sigma) ** (2 * generation))
     stalled_path = float(norm < (1.4 + 2 / (n + 1)) * chi_n)  # h_σ: no rank-one update while σ grows fast
     path_cov = (1 - c_cov) * state.path_cov + stalled_path * np.sqrt(c_cov * (2 - c_cov) * mu_eff) * step
-    rank_mu = (steps * weights[:, None]).T @ steps
+    # The worse half's negative weights are rescaled by n / |C^(-1/2) y|², which bounds how
+    # much they can shrink C (it stays positive definite).
+    lengths = np.maximum(np.sum(whiten(steps) ** 2, axis=-1), 1e-300)  # a point at the mean adds 0
+    scaled = np.where(weights >= 0, weights, weights * n / lengths)
+    rank_mu = (steps * scaled[:, None]).T @ steps
     cov = (
-        (1 - c_one - c_mu + (1 - stalled_path) * c_one * c_cov * (2 - c_cov)) * state.cov
+        (1 - c_one - c_mu * weights.sum() + (1 - stalled_path) * c_one * c_cov * (2 - c_cov)) * state.cov
         + c_one * np.outer(path_cov, path_cov)
         + c_mu * rank_mu
     )

@@ -30,12 +30,12 @@ def run(loss, state, generations, target=-np.inf):
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_it_learns_a_rotated_ill_conditioned_ellipsoid(seed):
-    """Only a learned covariance reaches 1e-8 here within 600 generations (pycma without its
-    active update takes about 350 on this problem, as this one does); an isotropic search
-    stalls on the condition number of 1e6."""
+    """Only a learned covariance reaches 1e-8 here within 600 generations (this one takes
+    about 260, pycma's default about 240, both without the active update about 350); an
+    isotropic search is still above 100 after 600, on the condition number of 1e6."""
     state = cmaes.init(np.full(DIM, 3.0), 1.0, sigma=1.0, popsize=12, seed=seed)
     state, best = run(ellipsoid, state, 600, target=1e-8)
-    assert best < 1e-8 and state.generation < 600
+    assert best < 1e-8 and state.generation < 400
     # The learned covariance is shaped like the inverse Hessian: its eigenvalues spread by
     # orders of magnitude, the smallest along the stiffest axis.
     eigenvalues, basis = np.linalg.eigh(state.cov)

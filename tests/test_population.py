@@ -264,3 +264,31 @@ def test_a_killed_batched_tune_resumes_to_the_identical_history(spec, tmp_path, 
         r["met_all_claims"] == "True" for r in population_rows
     )
     assert rr.load_scenario(out / "tuned.toml").data["gains"]["K"] == summary["tuned"]["gains.K"]
+
+
+@pytest.mark.slow  # the batched gradient compile of the test above (3 members, blocks of 2)
+def test_the_cli_searches_by_cma_es_then_refines(tmp_path, capsys):
+    import tomli_w
+
+    from regionreach_jax import cli
+
+    data = tune_data(population={"size": 0, "screen": 8, "top": 3, "popsize": 4}, optimizer={"steps": 1})
+    path = tmp_path / "tune.toml"
+    path.write_text(tomli_w.dumps(data))
+    out = tmp_path / "cli"
+    assert cli.main(["tune", str(path), "--out", str(out), "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "search: cma-es, 8 rollouts (2 generations of 4)" in printed
+    assert "3 members, 1 gradient steps" in printed and "search/" in printed
+    summary = json.loads((out / "tune_summary.json").read_text())
+    assert summary["search"]["method"] == "cma-es" and summary["search"]["rollouts"] == 8
+    assert summary["start"]["gains.K"] == [3.0, 3.0]  # the file's start, where the search began
+    searched = list(csv.DictReader((out / "search" / "history.csv").open()))
+    refined = [row for row in csv.DictReader((out / "history.csv").open()) if row["step"] == "0"]
+    best_searched = sorted(float(row["loss"]) for row in searched)[:3]
+    np.testing.assert_allclose(sorted(float(row["loss"]) for row in refined), best_searched, rtol=1e-9)
+    assert (
+        cli.main(["tune", str(path), "--out", str(tmp_path / "random"), "--quiet", "--search", "random"]) == 0
+    )
+    assert "search: random, 8 rollouts" in capsys.readouterr().out
+    assert (tmp_path / "random" / "screen" / "results.csv").exists()
