@@ -1,10 +1,10 @@
 """CMA-ES on NumPy arrays: the tuner's search (``population.search = "cma-es"``).
 
 The (μ/μ_w, λ) evolution strategy with cumulative step-size adaptation and rank-one plus
-rank-μ covariance updates, the latter active (the worse half of a generation, with
+rank-μ covariance updates, optionally active (the worse half of a generation, with
 negative weights, shrinks the covariance along its directions), with the default constants
 of Hansen's tutorial ("The CMA Evolution Strategy: A Tutorial", 2016, Table 1), which are
-also pycma's defaults. :func:`ask` samples a generation and
+also pycma's. :func:`ask` samples a generation and
 :func:`tell` updates the state from its losses; both are pure functions of a small
 :class:`State` of arrays, so a search checkpoints as arrays and resumes bit for bit.
 
@@ -25,7 +25,7 @@ import numpy as np
 class State:
     """One search: ``mean [n]``, ``sigma``, covariance ``cov [n, n]``, evolution paths
     ``path_sigma`` and ``path_cov [n]``, ``generation`` (generations told so far),
-    ``popsize`` (λ) and ``seed``."""
+    ``popsize`` (λ), ``seed`` and ``active`` (whether the worse half shrinks the covariance)."""
 
     mean: np.ndarray
     sigma: float
@@ -35,13 +35,14 @@ class State:
     generation: int
     popsize: int
     seed: int
+    active: bool = False
 
     def to_arrays(self) -> dict:
         return {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_arrays(cls, arrays) -> State:
-        scalars = {"sigma": float, "generation": int, "popsize": int, "seed": int}
+        scalars = {"sigma": float, "generation": int, "popsize": int, "seed": int, "active": bool}
         return cls(
             **{
                 f.name: scalars[f.name](arrays[f.name]) if f.name in scalars else np.array(arrays[f.name])
@@ -50,9 +51,15 @@ class State:
         )
 
 
-def init(mean, stds, *, sigma: float = 0.25, popsize: int | None = None, seed: int = 0) -> State:
+def init(
+    mean, stds, *, sigma: float = 0.25, popsize: int | None = None, seed: int = 0, active: bool = False
+) -> State:
     """A search from ``mean`` whose first generation spreads each coordinate by
-    ``sigma * stds`` (pycma's ``CMA_stds``); ``popsize`` defaults to ``4 + 3 ln n``."""
+    ``sigma * stds`` (pycma's ``CMA_stds``); ``popsize`` defaults to ``4 + 3 ln n``.
+
+    ``active``: the active rank-μ update (pycma's default). It learns an ill-conditioned
+    covariance faster, but over the 8-16 generations a tuning search runs here it measured
+    no better (``docs/tuning.md``), so the tuner leaves it off."""
     mean = np.asarray(mean, float)
     stds = np.broadcast_to(np.asarray(stds, float), mean.shape)
     n = mean.size
@@ -64,7 +71,7 @@ def init(mean, stds, *, sigma: float = 0.25, popsize: int | None = None, seed: i
     if popsize < 4:
         raise ValueError(f"cma-es: popsize {popsize} is below 4 (two parents at least)")
     zeros = np.zeros(n)
-    return State(mean, float(sigma), np.diag(stds**2), zeros, zeros, 0, int(popsize), int(seed))
+    return State(mean, float(sigma), np.diag(stds**2), zeros, zeros, 0, int(popsize), int(seed), bool(active))
 
 
 def _constants(n: int, popsize: int):
@@ -108,6 +115,8 @@ def tell(state: State, points, losses) -> State:
     points, losses = np.asarray(points, float), np.asarray(losses, float)
     n = state.mean.size
     weights, mu_eff, c_sigma, d_sigma, c_cov, c_one, c_mu, chi_n = _constants(n, state.popsize)
+    if not state.active:
+        weights = np.maximum(weights, 0.0)
     order = np.argsort(np.where(np.isfinite(losses), losses, np.inf), kind="stable")
     steps = (points[order] - state.mean) / state.sigma  # y_i:λ, best first
     step = np.maximum(weights, 0.0) @ steps  # y_w: the better half moves the mean

@@ -29,13 +29,15 @@ def run(loss, state, generations, target=-np.inf):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_it_learns_a_rotated_ill_conditioned_ellipsoid(seed):
-    """Only a learned covariance reaches 1e-8 here within 600 generations (this one takes
-    about 260, pycma's default about 240, both without the active update about 350); an
-    isotropic search is still above 100 after 600, on the condition number of 1e6."""
-    state = cmaes.init(np.full(DIM, 3.0), 1.0, sigma=1.0, popsize=12, seed=seed)
+@pytest.mark.parametrize("active, within", [(False, 450), (True, 320)])
+def test_it_learns_a_rotated_ill_conditioned_ellipsoid(seed, active, within):
+    """Only a learned covariance reaches 1e-8 here within 600 generations: this one takes
+    about 350 (pycma without its active update the same), about 260 with it (pycma's
+    default about 240); an isotropic search is still above 100 after 600, on the
+    condition number of 1e6."""
+    state = cmaes.init(np.full(DIM, 3.0), 1.0, sigma=1.0, popsize=12, seed=seed, active=active)
     state, best = run(ellipsoid, state, 600, target=1e-8)
-    assert best < 1e-8 and state.generation < 400
+    assert best < 1e-8 and state.generation < within
     # The learned covariance is shaped like the inverse Hessian: its eigenvalues spread by
     # orders of magnitude, the smallest along the stiffest axis.
     eigenvalues, basis = np.linalg.eigh(state.cov)
@@ -60,7 +62,7 @@ def test_translating_the_problem_translates_the_search(shift, seed):
 
 
 def test_a_search_is_deterministic_and_resumes_from_its_arrays(tmp_path):
-    state = cmaes.init(np.zeros(4), [1.0, 2.0, 3.0, 4.0], popsize=8, seed=5)
+    state = cmaes.init(np.zeros(4), [1.0, 2.0, 3.0, 4.0], popsize=8, seed=5, active=True)
     whole, _ = run(lambda x: np.sum((x - 1) ** 2, axis=-1), state, 10)
     half, _ = run(lambda x: np.sum((x - 1) ** 2, axis=-1), state, 4)
     np.savez(tmp_path / "state.npz", **half.to_arrays())
@@ -72,8 +74,9 @@ def test_a_search_is_deterministic_and_resumes_from_its_arrays(tmp_path):
     assert not np.array_equal(cmaes.ask(state), cmaes.ask(cmaes.init(np.zeros(4), 1.0, popsize=8, seed=6)))
 
 
-def test_non_finite_losses_rank_last():
-    state = cmaes.init(np.zeros(3), 1.0, popsize=6, seed=0)
+@pytest.mark.parametrize("active", [False, True])
+def test_non_finite_losses_rank_last(active):
+    state = cmaes.init(np.zeros(3), 1.0, popsize=6, seed=0, active=active)
     points = cmaes.ask(state)
     losses = np.sum(points**2, axis=-1)
     worst = int(np.argmax(losses))
