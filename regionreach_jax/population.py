@@ -522,9 +522,7 @@ def tune_population(
         if checkpoint is not None:
             _save(checkpoint, stamp, step, u, opt_state, lr_scale, frozen)
             _write_history(history, out / "history.csv")
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"best {np.min(values):.4g}, {int(np.sum(values <= 0))} meet")
+        _advance(bar, values)
     if bar is not None:
         bar.close()
     if checkpoint is not None:
@@ -809,9 +807,7 @@ def cma_search(
         if out is not None:
             _save_search(out / "checkpoint.npz", stamp, state, points, losses, terms)
             _write_history(history, out / "history.csv")
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix_str(f"best {np.min(losses):.4g}, {int(np.sum(losses <= 0))} meet")
+        _advance(bar, losses)
     if bar is not None:
         bar.close()
     return {
@@ -821,6 +817,13 @@ def cma_search(
         "generations": state.generation,
         "sigma": state.sigma,
     }
+
+
+def _advance(bar, losses):
+    """One step (or generation) more on the progress bar, with the best loss so far."""
+    if bar is not None:
+        bar.update(1)
+        bar.set_postfix_str(f"best {np.min(losses):.4g}, {int(np.sum(losses <= 0))} meet")
 
 
 def _search_rows(spec, state, trial, losses, terms, dtype) -> list[dict]:
