@@ -161,12 +161,14 @@ def screen_refine(spec, budget_s, members, chunk, seed=2000) -> dict:
     return _descend(spec, _values_of_rows(spec, ranked), remaining, t0, "screen+refine", rollouts)
 
 
-def tuner(spec, budget_s, members) -> dict:
+def tuner(spec, budget_s, members, popsize) -> dict:
     """(e) the tuner's default: ``regionreach tune`` with its CMA-ES search (as many
     rollouts as the budget allows, the tune file's ``stop_when_met``), then the gradient
     refinement of its best ``members`` in what is left of the budget."""
     t0 = time.perf_counter()
-    population = tune_lib.dataclasses.replace(spec.population, search="cma-es", top=members, screen=10**7)
+    population = tune_lib.dataclasses.replace(
+        spec.population, search="cma-es", top=members, screen=10**7, popsize=popsize
+    )
     spec = tune_lib.dataclasses.replace(spec, population=population)
     result = pop.tune(spec, steps=10**6, budget_s=budget_s, dtype=DTYPE, finish=False)
     return _outcome(spec, result, t0, "tuner", result.search["rollouts"]) | {"search": result.search}
@@ -214,7 +216,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--budget", type=float, nargs="+", default=[60.0, 240.0], help="seconds")
     parser.add_argument("--members", type=int, default=16, help="gradient population size")
     parser.add_argument("--chunk", type=int, default=256, help="random members per sweep chunk")
-    parser.add_argument("--popsize", type=int, default=32, help="CMA-ES population (one batched rollout)")
+    parser.add_argument(
+        "--popsize", type=int, default=32, help="CMA-ES members a generation, pycma's and the tuner's"
+    )
     parser.add_argument(
         "--methods",
         nargs="+",
@@ -236,7 +240,7 @@ def main(argv=None) -> dict:
         elif method == "cma-es":
             row = cma_es(spec, budget, args.popsize)
         elif method == "tuner":
-            row = tuner(spec, budget, args.members)
+            row = tuner(spec, budget, args.members, args.popsize)
         else:
             row = screen_refine(spec, budget, args.members, args.chunk)
         print(json.dumps(row))
