@@ -360,7 +360,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     tu.add_argument(
         "--search",
-        choices=["cma-es", "random"],
+        choices=["cma-es", "random"],  # tuning.SEARCHES (not imported: the parser stays jax-free)
         help="the search before the refinement (default: the file's population.search, else cma-es)",
     )
     _add_run_options(tu)

@@ -140,10 +140,7 @@ def _velocity_panel(ax, t, v, vel, dim, paths, colors, result, label):
 def _finish(fig, result, title, path):
     """The figure's heading, then the file (closed once written)."""
     fig.suptitle(_heading(result, title))
-    if path is not None:
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-    return fig
+    return _save(fig, path)
 
 
 def _heading(result, title):
@@ -434,8 +431,9 @@ def loss_curve(history, path=None, search=None):
         generations = np.array([row["generation"] for row in search])
         losses = np.array([row["loss"] for row in search], float)
         ax.plot(generations, losses, ".", color="0.6", ms=3, label="members")
-        best = [np.nanmin(np.where(generations <= g, losses, np.inf)) for g in np.unique(generations)]
-        ax.plot(np.unique(generations), best, color="k", lw=2, label="best so far")
+        each = np.unique(generations)
+        best = np.minimum.accumulate([np.nanmin(losses[generations == g]) for g in each])
+        ax.plot(each, best, color="k", lw=2, label="best so far")
         ax.set_xlabel("CMA-ES generation")
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(f"search: {len(search)} rollouts" + ("" if refined else "; no gradient steps needed"))

@@ -43,6 +43,7 @@ from . import sweeps as sweep_lib
 from .controller import Config, Params
 from .simulation import fig1_claims
 from .tuning import (
+    SEARCHES,
     Parameter,
     Population,
     TuneSpec,
@@ -400,15 +401,18 @@ class TuneResult:
     search: dict | None = None  # how a search chose the starts (``cma-es``), if one did
 
 
-def _row(step, member, value, terms, values, grad_norm, lr_scale, rejected, frozen) -> dict:
-    row = {"step": step, "member": member, "loss": float(value)}
+def _member_fields(member, value, terms, values) -> dict:
+    """A member's loss, loss terms and values (an entry per column), for a history row."""
+    row = {"member": member, "loss": float(value)}
     row |= {name: float(v[member]) for name, v in terms.items() if name != "completed"}
     row["completed"] = bool(terms["completed"][member] >= 0.5)
     for key, v in member_values(values, member).items():
-        if isinstance(v, list):
-            row |= {f"{key}[{i}]": x for i, x in enumerate(v)}
-        else:
-            row[key] = v
+        row |= {f"{key}[{i}]": x for i, x in enumerate(v)} if isinstance(v, list) else {key: v}
+    return row
+
+
+def _row(step, member, value, terms, values, grad_norm, lr_scale, rejected, frozen) -> dict:
+    row = {"step": step} | _member_fields(member, value, terms, values)
     row |= {"grad_norm": float(grad_norm), "lr_scale": float(lr_scale), "rejected": int(rejected)}
     row["frozen"] = bool(frozen)
     return row
@@ -828,15 +832,12 @@ def _advance(bar, losses):
 
 def _search_rows(spec, state, trial, losses, terms, dtype) -> list[dict]:
     values = to_values(spec, from_points(spec, trial, dtype))
-    rows = []
-    for m in range(len(losses)):
-        row = {"generation": state.generation, "member": m, "loss": float(losses[m])}
-        row |= {name: float(v[m]) for name, v in terms.items() if name != "completed"}
-        row["completed"] = bool(terms["completed"][m] >= 0.5)
-        for key, v in member_values(values, m).items():
-            row |= {f"{key}[{i}]": x for i, x in enumerate(v)} if isinstance(v, list) else {key: v}
-        rows.append(row | {"sigma": state.sigma})
-    return rows
+    return [
+        {"generation": state.generation}
+        | _member_fields(m, losses[m], terms, values)
+        | {"sigma": state.sigma}
+        for m in range(len(losses))
+    ]
 
 
 def _save_search(path: pathlib.Path, stamp, state, points, losses, terms):
@@ -896,7 +897,7 @@ def screen_then_refine(
     clock0 = time.perf_counter()
     population = spec.population or Population()
     search = search or population.search
-    if search not in SEARCHES:
+    if search not in SEARCHES:  # the Python API's argument (files and the CLI are checked)
         raise ValueError(f"--search {search!r}: expected one of {', '.join(SEARCHES)}")
     if members < population.top:
         raise ValueError(
@@ -946,9 +947,6 @@ def screen_then_refine(
         origin=origin,
         **kwargs,
     )
-
-
-SEARCHES = ("cma-es", "random")
 
 
 def summary_lines(result: TuneResult) -> list[str]:

@@ -416,6 +416,10 @@ class TuneSpec:
 _SPEC_KEYS = {"base", "overrides", "parameters", "loss", "optimizer", "robust", "options", "population"}
 
 
+SEARCHES = ("cma-es", "random")
+"""The searches before a refinement (``population.search``; the first is the default)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Population:
     """Batched multi-start settings (``[population]``): ``size`` draws within the parameters'
@@ -431,7 +435,7 @@ class Population:
     stop_when_met: int = 0
     block_size: int = 8
     screen: int = 0  # > 0: first a search of this many rollouts, then refine its top
-    search: str = "cma-es"  # the search: "cma-es" or "random" (a random sweep)
+    search: str = SEARCHES[0]  # the search: "cma-es" or "random" (a random sweep)
     popsize: int = 32  # CMA-ES members a generation (one batched forward rollout)
 
 
@@ -469,8 +473,8 @@ def _parse_population(table: dict, base_dir) -> Population | None:
     if not isinstance(rank_by, str):
         raise ValueError(f"population.rank_by: expected 'claims' or a results.csv column, got {rank_by!r}")
     search = table.get("search", Population.search)
-    if search not in ("cma-es", "random"):
-        raise ValueError(f"population.search: expected 'cma-es' or 'random', got {search!r}")
+    if search not in SEARCHES:
+        raise ValueError(f"population.search: expected {' or '.join(map(repr, SEARCHES))}, got {search!r}")
     if sum(bool(x) for x in (init_from, numbers["screen"], size)) > 1:
         raise ValueError("population: give one of size (draws), init_from (a sweep's results) or screen")
     return Population(
