@@ -1,32 +1,45 @@
-"""Gradient cost: forward vs reverse-mode gradient time and peak memory of the tuning loss.
+"""Gradient cost: forward vs reverse-mode gradient time, peak memory and loop instructions of
+the tuning loss, for this checkout and (``--baseline DIR``) another, side by side.
 
 The loss is the tuner's (``regionreach_jax.tuning.make_loss``) on the ``paper-stabilized``
 preset, differentiated with respect to its gains (K, Γ, γ, α0, β0, l_1, κ). Each case runs
 in its own process, so its peak resident memory is its own:
 
-    python benchmarks/gradient_cost.py [--steps 1000 30000] [--chunk 200] [--json PATH]
+    python benchmarks/gradient_cost.py [--steps 1000 30000] [--chunk 200] [--rounds 3]
+        [--baseline DIR] [--json PATH]
 
 Cases: every step count with checkpointing (nested scan, ``jax.checkpoint`` per chunk of
 ``--chunk`` steps) and without (one scan that stores every step's residuals); and a batched
 row (``--members P`` over ``--batched-steps``): the population engine of
 ``regionreach_jax.population`` (member-minor, ``shard_map`` over the host devices, member
-blocks), its gradient against its own forward pass, both per member. Times are the best of
-``--repeats`` runs after compiling; compile time is reported separately. Every row has
-``members`` (1 for a single run) and ``ratio`` (gradient / forward).
+blocks), its gradient against its own forward pass, both per member. Within a process a
+time is the best of ``--repeats`` calls after compiling; each case runs ``--rounds`` times
+in fresh processes, the checkouts interleaved, and the table gives the median and the
+spread (min-max) of the rounds. Every row has ``members`` (1 for a single run) and
+``ratio`` (gradient / forward, the median of the rounds' ratios).
+
+Instructions (single-run rows): the largest loop body of the compiled forward and of the
+compiled gradient (the reverse pass's step), counted by ``step_cost.loop_body_counts``
+(a stage loop counts once per stage); on XLA:CPU they, not the flops, set a small step's cost.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import resource
+import statistics
 import subprocess
 import sys
 import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from step_cost import loop_body_counts  # noqa: E402
 from timing import best_time  # noqa: E402
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 KEYS = [
     "gains.K",
@@ -132,9 +145,13 @@ def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
 
     fwd_compile, fwd = timed(forward)
     grad_compile, grad = timed(gradient)
+    forward_body = loop_body_counts(forward.lower(u0).compile().as_text())["instructions"]
+    gradient_body = loop_body_counts(gradient.lower(u0).compile().as_text())["instructions"]
     return {
         "steps": steps,
         "members": 1,
+        "forward_body_instructions": forward_body,
+        "backward_body_instructions": gradient_body,
         "checkpoint": checkpoint,
         "chunk": chunk if checkpoint else None,
         "forward_s": fwd,
@@ -146,10 +163,50 @@ def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
     }
 
 
-def _line(row: dict) -> str:
+def _child(checkout: pathlib.Path, flags: list[str], env=None) -> dict:
+    """One case in a fresh process, importing ``regionreach_jax`` from ``checkout``."""
+    env = dict(env or os.environ, PYTHONPATH=str(checkout))
+    done = subprocess.run(
+        [sys.executable, __file__, *flags], capture_output=True, text=True, env=env, cwd=checkout
+    )
+    if done.returncode != 0:
+        return {"error": done.stderr.strip().splitlines()[-1:]}
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _spread(values) -> dict:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values)}
+
+
+def _summary(runs: list[dict]) -> dict:
+    """One row from a case's rounds: the first round's fields, the timed ones as medians
+    (and their spreads under ``spread``)."""
+    good = [run for run in runs if "error" not in run]
+    if not good:
+        return runs[0]
+    row = dict(good[0])
+    timed = ["forward_s", "gradient_s", "forward_compile_s", "gradient_compile_s", "peak_rss_mb"]
+    if "forward_per_member_s" in row:
+        timed += ["forward_per_member_s", "gradient_per_member_s"]
+    row["ratio"] = statistics.median(run["gradient_s"] / run["forward_s"] for run in good)
+    row["spread"] = {key: _spread([run[key] for run in good]) for key in timed}
+    row["spread"]["ratio"] = _spread([run["gradient_s"] / run["forward_s"] for run in good])
+    for key in timed:
+        row[key] = row["spread"][key]["median"]
+    row["rounds"] = len(good)
+    return row
+
+
+def _line(name: str, row: dict) -> str:
+    if "error" in row:
+        return f"{name:<10}{row['steps']:>7}{str(row['checkpoint']):>6}  failed: {row['error']}"
+    ratio = row["spread"]["ratio"]
+    body = row.get("forward_body_instructions")
+    counts = f"{body:>6}{row['backward_body_instructions']:>6}" if body else f"{'':>12}"
     return (
-        f"{row['steps']:>7}{str(row['checkpoint']):>6}{row['forward_s']:>11.3f}{row['gradient_s']:>12.3f}"
-        f"{row['ratio']:>7.2f}{row['gradient_compile_s']:>11.1f}{row['peak_rss_mb']:>9.0f}"
+        f"{name:<10}{row['steps']:>7}{row['members']:>5}{str(row['checkpoint']):>6}{row['forward_s']:>10.3f}"
+        f"{row['gradient_s']:>10.3f}{row['ratio']:>7.2f} ({ratio['min']:.2f}-{ratio['max']:.2f})"
+        f"{counts}{row['gradient_compile_s']:>9.1f}{row['peak_rss_mb']:>8.0f}"
     )
 
 
@@ -157,8 +214,10 @@ def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[1000, 30000])
     parser.add_argument("--chunk", type=int, default=200)
-    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--repeats", type=int, default=2, help="timed calls per process (the best counts)")
+    parser.add_argument("--rounds", type=int, default=3, help="fresh processes per case and checkout")
     parser.add_argument("--no-plain", action="store_true", help="skip the cases without checkpointing")
+    parser.add_argument("--baseline", type=pathlib.Path, help="another checkout to time side by side")
     parser.add_argument("--json", type=pathlib.Path)
     parser.add_argument("--members", type=int, default=64, help="members of the batched row (0: none)")
     parser.add_argument("--batched-steps", type=int, default=10000)
@@ -171,66 +230,42 @@ def main(argv=None) -> dict:
     if args.batched_case:
         print(json.dumps(run_batched(args.batched_case, args.members, args.chunk, args.repeats)))
         return {}
-    rows = []
-    print("paper-stabilized, gradient of the tuning loss w.r.t. 10 gain entries, float64")
-    head = f"{'steps':>7}{'ckpt':>6}{'forward s':>11}{'gradient s':>12}{'ratio':>7}"
-    print(head + f"{'compile s':>11}{'peak MB':>9}")
+    checkouts = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
+    common = ["--chunk", str(args.chunk), "--repeats", str(args.repeats)]
+    cases = []  # (flags, env, identity)
     for steps in args.steps:
         for checkpoint in (True, False):
             if not checkpoint and args.no_plain:
                 continue
-            cmd = [
-                sys.executable,
-                __file__,
-                "--case",
-                str(steps),
-                "1" if checkpoint else "0",
-                "--chunk",
-                str(args.chunk),
-                "--repeats",
-                str(args.repeats),
-            ]
-            done = subprocess.run(cmd, capture_output=True, text=True)
-            if done.returncode != 0:
-                row = {
-                    "steps": steps,
-                    "checkpoint": checkpoint,
-                    "forward_s": None,
-                    "gradient_s": None,
-                    "peak_rss_mb": None,
-                    "error": done.stderr.strip().splitlines()[-1:],
-                }
-                print(f"{steps:>7}{str(checkpoint):>6}  failed: {row['error']}")
-            else:
-                row = json.loads(done.stdout.strip().splitlines()[-1])
-                print(_line(row))
-            rows.append(row)
+            cases.append(
+                (["--case", str(steps), "1" if checkpoint else "0", *common], None, (steps, 1, checkpoint))
+            )
     if args.members:
-        import os
-
         # One host device per core, as the CLI's sweeps and tunes use them.
         env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={os.cpu_count()}")
-        cmd = [
-            sys.executable,
-            __file__,
-            "--batched-case",
-            str(args.batched_steps),
-            "--members",
-            str(args.members),
-        ]
-        cmd += ["--chunk", str(args.chunk), "--repeats", str(args.repeats)]
-        done = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        if done.returncode != 0:
-            print(f"batched: failed: {done.stderr.strip().splitlines()[-1:]}")
-        else:
-            row = json.loads(done.stdout.strip().splitlines()[-1])
-            print(
-                _line(row) + f"   <- {row['members']} members on {row['devices']} devices: "
-                f"{row['forward_per_member_s'] * 1e3:.1f} ms forward, "
-                f"{row['gradient_per_member_s'] * 1e3:.1f} ms gradient per member"
-            )
+        flags = ["--batched-case", str(args.batched_steps), "--members", str(args.members), *common]
+        cases.append((flags, env, (args.batched_steps, args.members, True)))
+    print("paper-stabilized, gradient of the tuning loss w.r.t. 10 gain entries, float64;")
+    print(
+        f"medians of {args.rounds} rounds (fresh processes, checkouts interleaved), ratio spread in brackets"
+    )
+    head = f"{'checkout':<10}{'steps':>7}{'mem':>5}{'ckpt':>6}{'fwd s':>10}{'grad s':>10}{'ratio':>7}{'':>12}"
+    print(head + f"{'fwd ins':>6}{'bwd ins':>8}{'comp s':>8}{'peak MB':>8}")
+    rows = []
+    for flags, env, (steps, members, checkpoint) in cases:
+        runs = {name: [] for name in checkouts}
+        for _ in range(args.rounds):
+            for name, checkout in checkouts.items():
+                run = _child(checkout, flags, env)
+                run.setdefault("steps", steps)
+                run.setdefault("members", members)
+                run.setdefault("checkpoint", checkpoint)
+                runs[name].append(run)
+        for name in checkouts:
+            row = _summary(runs[name]) | {"checkout": name}
+            print(_line(name, row))
             rows.append(row)
-    result = {"rows": rows}
+    result = {"rows": rows, "baseline": str(args.baseline) if args.baseline else None}
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
     return result

@@ -49,7 +49,17 @@ from jax.ad_checkpoint import checkpoint_name
 from . import collision, regions
 from . import neighbors as nbr
 from .controller import STATE_FIELDS, Aux, Config, Params, State, closed_loop, initial_state
-from .solvers import SOLVERS, StepControl, embedded_step, error_ratio, interpolate, next_step_size, rk4
+from .solvers import (
+    SOLVERS,
+    StepControl,
+    embedded_step,
+    error_ratio,
+    interpolate,
+    next_step_size,
+    nonfinite_safe,
+    rk4,
+    rk4_adjoint,
+)
 
 RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS, INCOMPLETE = 0, 1, 2, 3, 4, 5
 STATUS_NAMES = {
@@ -426,7 +436,8 @@ def make_attempt(
     *,
     accumulate: Callable | None = None,
     locate_events: bool = True,
-    step_wrapper: Callable | None = None,
+    safe_backward: bool = False,
+    quadrature: str = "left",
     dense_output: bool = False,
 ):
     """The core: one guarded step attempt for a run or every member of an ensemble.
@@ -434,10 +445,20 @@ def make_attempt(
     Args:
       cfg: static configuration (``cfg.integrator`` picks the solver).
       accumulate: ``rates(t, state, aux, params) -> pytree`` integrated over the run into
-        ``carry.loss`` (the tuner's loss) by the solver's own stages, on accepted steps.
+        ``carry.loss`` (the tuner's loss), on accepted steps.
+      quadrature: how RK4 integrates ``accumulate``. ``"left"``: once per step, at the
+        step's start, from the first stage's ``aux`` (``Σ_k r(t_k) dt``: error
+        ``-dt/2 (r(T) - r(0)) + O(dt²)``, the trapezoid rule's end correction; a quarter of
+        the rate evaluations and their reverse passes). ``"stages"``: as extra state
+        components through the four stages (fourth order). The adaptive pairs always use
+        their stages (a step there is long; the left-point rule's error would be its size).
       locate_events: locate a barrier crossing inside its step (a few extra pair scans on
         the rare step that crosses; the tuner, which only needs the stop, turns it off).
-      step_wrapper: wraps the solver's step function (the tuner's non-finite-safe backward).
+      safe_backward: the reverse pass the tuner needs: zero for a member whose step is
+        non-finite, so a diverging run's gradient stays finite. RK4's is written by hand
+        (:func:`~regionreach_jax.solvers.rk4_adjoint`); the pairs' is autodiff of the step
+        recomputed (:func:`~regionreach_jax.solvers.nonfinite_safe`). A ``custom_vjp``:
+        forward mode (``jax.jvp``) needs ``False``, plain autodiff.
       dense_output: also return what the adaptive pair's interpolant needs (see below).
 
     Returns:
@@ -457,10 +478,13 @@ def make_attempt(
     tableau = SOLVERS[cfg.integrator]
     control = cfg.control
     last_save = num_blocks(cfg)
-    # The loss rides along as extra state components, integrated by the same stages (so the
-    # pair's order, not a left-point rule, sets its quadrature error), and left out of the
-    # error test (so accumulating a loss never changes the steps).
-    if accumulate is None:
+    if quadrature not in ("left", "stages"):
+        raise ValueError(f"quadrature: 'left' or 'stages', got {quadrature!r}")
+    # With the stages, the loss rides along as extra state components (so the pair's order,
+    # not a left-point rule, sets its quadrature error), left out of the error test (so
+    # accumulating a loss never changes the steps).
+    left_point = accumulate is not None and tableau is None and quadrature == "left"
+    if accumulate is None or left_point:
         field, split, join = vector_field, (lambda y: (y, None)), (lambda y, loss: y)
     else:
 
@@ -471,7 +495,10 @@ def make_attempt(
         split, join = (lambda y: y), (lambda y, loss: (y, loss))
 
     if tableau is None:
-        solver = rk4(field, cfg.dt, unrolled=cfg.rk4_stages == "unrolled")
+        if safe_backward:
+            solver = rk4_adjoint(field, cfg.dt)
+        else:
+            solver = rk4(field, cfg.dt, unrolled=cfg.rk4_stages == "unrolled")
 
         def raw_step(t, y, h, args, first_stage):
             y_new, aux = solver(t, y, args)
@@ -486,7 +513,7 @@ def make_attempt(
             y_new, error, k_last, aux_last, ks = solver(t, y, h, args, k1)
             return y_new, split(error)[0], (split(k_last)[0], aux_last), aux, split(ks)[0]
 
-    step = step_wrapper(raw_step) if step_wrapper is not None else raw_step
+    step = nonfinite_safe(raw_step) if safe_backward and tableau is not None else raw_step
 
     def save_time(index, dtype):
         """Time of save ``index`` (``[*B]`` or ``[]`` ints): ``min(j save_every, num_steps) dt``."""
@@ -516,8 +543,13 @@ def make_attempt(
             )
 
         args = (params, neighbors)
-        new, error, next_stage, aux, stages = step(t, join(state, carry.loss), h, args, carry.first_stage)
+        y = state if left_point else join(state, carry.loss)
+        new, error, next_stage, aux, stages = step(t, y, h, args, carry.first_stage)
         new, new_loss = split(new)
+        if left_point:  # aux is the first stage's, at (t, state)
+            new_loss = jax.tree.map(
+                lambda total, rate: total + h * rate, carry.loss, accumulate(t, state, aux, params)
+            )
         if tableau is None:
             passed = jnp.ones_like(active)
         else:
@@ -876,7 +908,8 @@ def solve(
     loss0=None,
     checkpoint_every: int | None = 200,
     locate_events: bool = False,
-    step_wrapper: Callable | None = None,
+    safe_backward: bool = False,
+    quadrature: str = "left",
     frozen: jax.Array | None = None,
 ) -> Carry:
     """The whole run as a bounded ``lax.scan`` of :func:`max_attempts` attempts (reverse-mode
@@ -887,9 +920,16 @@ def solve(
 
     ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
     ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan).
-    ``accumulate``/``loss0``: the loss accumulator (see :func:`make_attempt`).
+    ``accumulate``/``loss0``: the loss accumulator; ``safe_backward``: the guarded reverse
+    pass; ``quadrature``: RK4's rule for the loss (see :func:`make_attempt`).
     """
-    attempt = make_attempt(cfg, accumulate=accumulate, locate_events=locate_events, step_wrapper=step_wrapper)
+    attempt = make_attempt(
+        cfg,
+        accumulate=accumulate,
+        locate_events=locate_events,
+        safe_backward=safe_backward,
+        quadrature=quadrature,
+    )
     carry = init_carry(cfg, params, loss0)
     if frozen is not None:
         carry = freeze(carry, frozen)

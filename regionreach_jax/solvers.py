@@ -1,6 +1,8 @@
 """Solvers and step-size control over pytrees (no model inside: any ``f(t, y, args)``).
 
-* :func:`rk4`: classic fourth-order Runge-Kutta with a fixed step.
+* :func:`rk4`: classic fourth-order Runge-Kutta with a fixed step; :func:`rk4_adjoint` the
+  same step with a hand-written, non-finite-guarded reverse pass (:func:`nonfinite_safe`
+  guards any step by recomputing it).
 * :data:`TSIT5`, :data:`DOPRI5`: explicit FSAL 5(4) pairs with an embedded error estimate,
   stepped by :func:`embedded_step`.
 * :class:`StepControl`, :func:`error_ratio`, :func:`next_step_size`: the PI step-size
@@ -14,6 +16,7 @@ the error ratio and the controller are then per member.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -71,6 +74,152 @@ def rk4(vector_field, dt, *, unrolled: bool = False):
 
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i is at t + c_i dt, from y + c_i dt k_{i-1}
 _RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
+
+
+# ----------------------------------------------------------------------------- reverse passes
+
+
+def finite_members(tree, batch: tuple) -> jax.Array:
+    """``[*B]``: whether every entry of a member is finite (``batch``: the trailing ensemble
+    axes; ``()`` for one run, where any leaf's non-finite entry counts)."""
+    nb = len(batch)
+
+    def per_member(leaf):
+        if nb and leaf.shape[leaf.ndim - nb :] == batch:
+            return jnp.all(jnp.isfinite(leaf), axis=tuple(range(leaf.ndim - nb)))
+        return jnp.all(jnp.isfinite(leaf))
+
+    return functools.reduce(jnp.logical_and, map(per_member, jax.tree.leaves(tree)), jnp.ones(batch, bool))
+
+
+def _zero_where_not(finite, grads):
+    """Cotangents with the members whose step was not finite zeroed (float0 left alone)."""
+    nb = finite.ndim
+
+    def mask(g):
+        if g.dtype == jax.dtypes.float0:
+            return g
+        ok = finite if nb and g.shape[g.ndim - nb :] == finite.shape else jnp.all(finite)
+        return jnp.where(ok, g, jnp.zeros_like(g))
+
+    return jax.tree.map(mask, grads)
+
+
+def nonfinite_safe(step):
+    """``step(t, ...)`` whose reverse pass is autodiff of the step recomputed from its inputs,
+    zeroed for the members whose output is non-finite (so a diverging, frozen step cannot
+    turn 0·inf into NaN; one member's blow-up leaves the others alone). ``t [*B]`` gives
+    the members. The adaptive pairs' guard; RK4 has :func:`rk4_adjoint`."""
+
+    @jax.custom_vjp
+    def safe(*args):
+        return step(*args)
+
+    def fwd(*args):
+        out = step(*args)
+        # Keep the step's inputs, not its linearisation: storing every intermediate of every
+        # step cost more in residual traffic than the recompute (measured: 29x the forward).
+        return out, (args, finite_members(out, jnp.shape(args[0])))
+
+    def bwd(res, cotangent):
+        args, finite = res
+        return _zero_where_not(finite, jax.vjp(step, *args)[1](cotangent))
+
+    safe.defvjp(fwd, bwd)
+    return safe
+
+
+def _differentiable(tree):
+    """``(leaves, rebuild, cotangent)``: the inexact leaves of ``tree``; ``rebuild(leaves)``
+    puts them back; ``cotangent(grads)`` is the whole tree's cotangent (float0 elsewhere)."""
+    leaves, treedef = jax.tree.flatten(tree)
+    where = [i for i, leaf in enumerate(leaves) if jnp.issubdtype(jnp.result_type(leaf), jnp.inexact)]
+
+    def put(values, rest):
+        out = list(rest)
+        for i, value in zip(where, values):
+            out[i] = value
+        return treedef.unflatten(out)
+
+    zeros = [np.zeros(np.shape(leaf), jax.dtypes.float0) for leaf in leaves]
+    return [leaves[i] for i in where], (lambda values: put(values, leaves)), (lambda grads: put(grads, zeros))
+
+
+def rk4_adjoint(vector_field, dt):
+    """:func:`rk4`'s step with its reverse pass written by hand and guarded like
+    :func:`nonfinite_safe`.
+
+    The forward pass keeps each stage's input ``y_i`` (four states: the step's only
+    residuals). The reverse pass walks the stages backwards in one ``lax.scan``: with
+    ``ȳ`` the cotangent of ``y_next = y + dt/6 Σ w_i k_i`` and ``ŷ_{i+1}`` that of stage
+    ``i+1``'s input ``y + c_{i+1} dt k_i``, ``k̄_i = (dt/6) w_i ȳ + c_{i+1} dt ŷ_{i+1}``, and
+    ``ŷ_i, ā_i = vjp(f at (t + c_i dt, y_i))(k̄_i)``; ``ȳ_y = ȳ + Σ ŷ_i``, ``ā = Σ ā_i``.
+    Only one stage's linearisation is alive at a time: autodiff of the stage scan stacks
+    every stage's intermediates and reads them back (measured: 2.2x the instructions of this
+    reverse pass). ``aux`` comes from the first stage, as in :func:`rk4`; ``t`` gets a zero
+    cotangent (fixed steps: the times are the step count's).
+    """
+    plain = rk4(vector_field, dt)
+    nodes, weights = np.asarray(_RK4_NODES), np.asarray(_RK4_WEIGHTS)
+
+    def with_stage_inputs(t, y, args):
+        def stage(carry, xs):
+            acc, k_prev = carry
+            node, weight = xs
+            y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
+            k, aux = vector_field(t + node * dt, y_stage, args)
+            acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
+            return (acc, k), (y_stage, aux)
+
+        zeros = jax.tree.map(jnp.zeros_like, y)
+        dtype = jnp.result_type(jax.tree.leaves(y)[0])
+        xs = (jnp.asarray(nodes, dtype), jnp.asarray(weights, dtype))
+        (acc, _), (inputs, aux) = jax.lax.scan(stage, (zeros, zeros), xs)
+        y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
+        return (y_next, jax.tree.map(lambda a: a[0], aux)), inputs
+
+    @jax.custom_vjp
+    def step(t, y, args):
+        return plain(t, y, args)
+
+    def fwd(t, y, args):
+        out, inputs = with_stage_inputs(t, y, args)
+        return out, (t, args, inputs, finite_members(out, jnp.shape(t)))
+
+    def bwd(res, cotangent):
+        t, args, inputs, finite = res
+        y_bar, aux_bar = cotangent
+        dtype = jnp.result_type(t)
+        # Cotangents for every inexact leaf of args: XLA drops the loop-carried sums of those
+        # the loss never reads (checked: restricting them to the tuned gains by symbolic zeros
+        # left the compiled reverse pass unchanged).
+        leaves, rebuild, args_cotangent = _differentiable(args)
+
+        def stage(carry, xs):
+            y_acc, next_input_bar, leaves_acc = carry
+            y_i, node, weight, next_node, first = xs
+            k_bar = jax.tree.map(
+                lambda a, b: ((dt / 6.0) * weight) * a + (next_node * dt) * b, y_bar, next_input_bar
+            )
+            _, pull = jax.vjp(lambda yy, ll: vector_field(t + node * dt, yy, rebuild(ll)), y_i, leaves)
+            input_bar, leaves_bar = pull((k_bar, jax.tree.map(lambda a: first * a, aux_bar)))
+            add = functools.partial(jax.tree.map, jnp.add)
+            return (add(y_acc, input_bar), input_bar, add(leaves_acc, leaves_bar)), None
+
+        xs = (
+            inputs,
+            jnp.asarray(nodes, dtype),
+            jnp.asarray(weights, dtype),
+            jnp.asarray(np.append(nodes[1:], 0.0), dtype),  # c_{i+1}; none after the last stage
+            jnp.asarray([1.0, 0.0, 0.0, 0.0], dtype),  # aux is the first stage's
+        )
+        init = (y_bar, jax.tree.map(jnp.zeros_like, y_bar), jax.tree.map(jnp.zeros_like, leaves))
+        (y_total, _, leaves_total), _ = jax.lax.scan(stage, init, xs, reverse=True)
+        grads = (jnp.zeros_like(t), y_total, args_cotangent(leaves_total))
+        return _zero_where_not(finite, grads)
+
+    step.defvjp(fwd, bwd)
+    return step
 
 
 def _empty_stages(y, count):

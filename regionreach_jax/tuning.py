@@ -65,6 +65,7 @@ TRANSFORMS = ("log", "linear")
 
 
 LOSS_KINDS = ("weighted", "claims")
+QUADRATURES = ("left", "stages")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,10 +91,15 @@ class LossSettings:
     margin_spacing: float = 0.02  # every final pairwise distance >= R + margin_spacing
     velocity_tolerance: float = 0.08  # |v_i - dx0/dt| <= this over the last `window` s
     softmin_width: float = 0.005
+    # RK4: the integrals by the left-point rule (rates once per step) or through the stages
+    # (four times per step; see integrate.make_attempt). The adaptive pairs use their stages.
+    quadrature: str = "left"
 
     def __post_init__(self):
         if self.kind not in LOSS_KINDS:
             raise ValueError(f"loss.kind: {self.kind!r} is not one of {LOSS_KINDS}")
+        if self.quadrature not in QUADRATURES:
+            raise ValueError(f"loss.quadrature: {self.quadrature!r} is not one of {QUADRATURES}")
         for name in ("violation", "velocity", "effort", "safety", *CLAIM_MARGINS):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"loss.{name}: must be >= 0, got {getattr(self, name)}")
@@ -185,51 +191,6 @@ def set_value(params: Params, key: str, value) -> Params:
         return dataclasses.replace(node, **{head: new})
 
     return replace(params, path)
-
-
-def _nonfinite_safe(step):
-    """``step(t, ...)`` whose backward pass is zero where its output is non-finite, so a
-    diverging step (frozen out of the carry) cannot turn 0·inf into NaN gradients. For a
-    member-minor ensemble (``t [*B]``) the test is per member: one member's blow-up leaves
-    the others' gradients alone."""
-
-    @jax.custom_vjp
-    def safe(*args):
-        return step(*args)
-
-    def per_member(leaf, batch):
-        nb = len(batch)
-        if nb and leaf.shape[leaf.ndim - nb :] == batch:
-            return jnp.all(jnp.isfinite(leaf), axis=tuple(range(leaf.ndim - nb)))
-        return jnp.all(jnp.isfinite(leaf))
-
-    def fwd(*args):
-        out = step(*args)
-        batch = jnp.shape(args[0])
-        finite = functools.reduce(
-            jnp.logical_and, [per_member(leaf, batch) for leaf in jax.tree.leaves(out)], jnp.ones(batch, bool)
-        )
-        # Keep the step's inputs, not its linearisation: the backward pass recomputes the
-        # step. Storing every intermediate of every step cost more in residual traffic than
-        # the recompute (measured: the gradient took 29x the forward, now about 4x).
-        return out, (args, finite)
-
-    def bwd(res, cotangent):
-        args, finite = res
-        _, vjp = jax.vjp(step, *args)
-        grads = vjp(cotangent)
-        nb = finite.ndim
-
-        def mask(g):
-            if g.dtype == jax.dtypes.float0:
-                return g
-            ok = finite if nb and g.shape[g.ndim - nb :] == finite.shape else jnp.all(finite)
-            return jnp.where(ok, g, jnp.zeros_like(g))
-
-        return jax.tree.map(mask, grads)
-
-    safe.defvjp(fwd, bwd)
-    return safe
 
 
 def _robot_sum(values, num_batch: int):
@@ -351,7 +312,8 @@ def make_loss(
             accumulate=rates,
             loss0={name: zero for name in integrals},
             checkpoint_every=checkpoint_every,
-            step_wrapper=_nonfinite_safe if safe_backward else None,
+            safe_backward=safe_backward,
+            quadrature=settings.quadrature,
             frozen=frozen,
         )
 
@@ -561,9 +523,11 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
     loss_table = _require_table(data, "loss")
     _known(loss_table, {f.name for f in dataclasses.fields(LossSettings)}, "loss")
     for key, value in loss_table.items():
-        if key != "kind" and not (isinstance(value, (int, float)) and not isinstance(value, bool)):
+        if key not in ("kind", "quadrature") and not (
+            isinstance(value, (int, float)) and not isinstance(value, bool)
+        ):
             raise ValueError(f"loss.{key}: expected a number, got {value!r}")
-    loss = LossSettings(**{k: v if k == "kind" else float(v) for k, v in loss_table.items()})
+    loss = LossSettings(**{k: v if k in ("kind", "quadrature") else float(v) for k, v in loss_table.items()})
 
     opt = _require_table(data, "optimizer")
     _known(opt, {"name", "learning_rate", "schedule", "clip_norm", "steps"}, "optimizer")

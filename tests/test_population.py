@@ -10,6 +10,7 @@ import pytest
 
 import regionreach_jax as rr
 from regionreach_jax import population as pop
+from regionreach_jax import solvers
 from regionreach_jax import tuning as tune_lib
 
 ENTRIES = {
@@ -187,7 +188,7 @@ def test_the_backward_guard_is_per_member():
     def step(t, y):
         return y / t  # member 1 divides by zero
 
-    safe = tune_lib._nonfinite_safe(step)
+    safe = solvers.nonfinite_safe(step)
     t = jnp.array([2.0, 0.0])
     grads = jax.grad(lambda y: jnp.sum(jnp.where(jnp.isfinite(safe(t, y)), safe(t, y), 0.0)))(
         jnp.ones((3, 2))
