@@ -52,28 +52,36 @@ def rk4(vector_field, dt, *, unrolled: bool = False):
         return y_next, aux
 
     def step(t, y, args):
-        def stage(carry, xs):
-            acc, k_prev = carry
-            node, weight = xs
-            y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
-            k, aux = vector_field(t + node * dt, y_stage, args)
-            acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
-            return (acc, k), aux
-
-        # Each stage's input needs only the stage before it (RK4's tableau is diagonal), so
-        # the scan carries that rate and the running sum k1 + 2 k2 + 2 k3 + k4, in that order.
-        zeros = jax.tree.map(jnp.zeros_like, y)
-        dtype = jnp.result_type(jax.tree.leaves(y)[0])
-        xs = (jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype))
-        (acc, _), aux = jax.lax.scan(stage, (zeros, zeros), xs)
-        y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
-        return y_next, jax.tree.map(lambda a: a[0], aux)
+        return _rk4_with_stage_inputs(vector_field, dt, t, y, args)[0]  # (the inputs are dropped)
 
     return written_out if unrolled else step
 
 
 _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i is at t + c_i dt, from y + c_i dt k_{i-1}
 _RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
+
+
+def _rk4_with_stage_inputs(vector_field, dt, t, y, args):
+    """``((y_next, aux), inputs)``: one RK4 step as a ``lax.scan`` over its stages, and each
+    stage's input ``y_i`` stacked on a leading axis (what the reverse pass needs; a caller
+    that drops them leaves them to dead-code elimination)."""
+
+    def stage(carry, xs):
+        acc, k_prev = carry
+        node, weight = xs
+        y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
+        k, aux = vector_field(t + node * dt, y_stage, args)
+        acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
+        return (acc, k), (y_stage, aux)
+
+    # Each stage's input needs only the stage before it (RK4's tableau is diagonal), so
+    # the scan carries that rate and the running sum k1 + 2 k2 + 2 k3 + k4, in that order.
+    zeros = jax.tree.map(jnp.zeros_like, y)
+    dtype = jnp.result_type(jax.tree.leaves(y)[0])
+    xs = (jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype))
+    (acc, _), (inputs, aux) = jax.lax.scan(stage, (zeros, zeros), xs)
+    y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
+    return (y_next, jax.tree.map(lambda a: a[0], aux)), inputs
 
 
 # ----------------------------------------------------------------------------- reverse passes
@@ -155,35 +163,19 @@ def rk4_adjoint(vector_field, dt):
     ``i+1``'s input ``y + c_{i+1} dt k_i``, ``k̄_i = (dt/6) w_i ȳ + c_{i+1} dt ŷ_{i+1}``, and
     ``ŷ_i, ā_i = vjp(f at (t + c_i dt, y_i))(k̄_i)``; ``ȳ_y = ȳ + Σ ŷ_i``, ``ā = Σ ā_i``.
     Only one stage's linearisation is alive at a time: autodiff of the stage scan stacks
-    every stage's intermediates and reads them back (measured: 2.2x the instructions of this
-    reverse pass). ``aux`` comes from the first stage, as in :func:`rk4`; ``t`` gets a zero
-    cotangent (fixed steps: the times are the step count's).
+    every stage's intermediates and reads them back (measured: 2.6x the instructions of this
+    reverse pass in the tuner's compiled loop). ``aux`` comes from the first stage, as in
+    :func:`rk4`; ``t`` gets a zero cotangent (fixed steps: the times are the step count's).
     """
     plain = rk4(vector_field, dt)
     nodes, weights = np.asarray(_RK4_NODES), np.asarray(_RK4_WEIGHTS)
-
-    def with_stage_inputs(t, y, args):
-        def stage(carry, xs):
-            acc, k_prev = carry
-            node, weight = xs
-            y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
-            k, aux = vector_field(t + node * dt, y_stage, args)
-            acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
-            return (acc, k), (y_stage, aux)
-
-        zeros = jax.tree.map(jnp.zeros_like, y)
-        dtype = jnp.result_type(jax.tree.leaves(y)[0])
-        xs = (jnp.asarray(nodes, dtype), jnp.asarray(weights, dtype))
-        (acc, _), (inputs, aux) = jax.lax.scan(stage, (zeros, zeros), xs)
-        y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
-        return (y_next, jax.tree.map(lambda a: a[0], aux)), inputs
 
     @jax.custom_vjp
     def step(t, y, args):
         return plain(t, y, args)
 
     def fwd(t, y, args):
-        out, inputs = with_stage_inputs(t, y, args)
+        out, inputs = _rk4_with_stage_inputs(vector_field, dt, t, y, args)
         return out, (t, args, inputs, finite_members(out, jnp.shape(t)))
 
     def bwd(res, cotangent):

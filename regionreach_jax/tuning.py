@@ -8,8 +8,11 @@ loss term it sets.
 
 The loss is carried through the time-stepping core (``integrate.solve``) as running
 integrals (no saved trajectory), so its gradient is one reverse pass over a ``lax.scan``.
-Memory stays bounded on long horizons by a nested scan whose chunks are
-``jax.checkpoint``-ed (recomputed in the backward pass).
+With RK4 the integrals take their rates once per step, at the step's start
+(``loss.quadrature = "left"``, the default: error ``-dt/2 (r(T) - r(0)) + O(dt²)``;
+``"stages"`` integrates them through RK4's four stages), and RK4's reverse pass is written
+by hand (``solvers.rk4_adjoint``). Memory stays bounded on long horizons by a nested scan
+whose chunks are ``jax.checkpoint``-ed (recomputed in the backward pass).
 
 Loss (weights and window are settings, see :class:`LossSettings`)::
 
@@ -23,8 +26,9 @@ Loss (weights and window are settings, see :class:`LossSettings`)::
 
 so a run that diverges or crosses the barrier scores strictly worse than any completed one,
 and earlier stops score worse than later ones. A step whose result is non-finite is frozen
-out of the carry and its backward pass returns zeros (a ``custom_vjp``), so a diverging run
-gives finite gradients. For ``L`` well below ``cap`` the loss is ``L``.
+out of the carry and its backward pass returns zeros (RK4's hand-written ``custom_vjp``;
+for the adaptive pairs ``solvers.nonfinite_safe``), so a diverging run gives finite
+gradients. For ``L`` well below ``cap`` the loss is ``L``.
 
 Each tuned value lives in an unconstrained coordinate: ``log`` for positive gains (default)
 or ``linear``; with bounds ``[lo, hi]`` a sigmoid maps onto them.
