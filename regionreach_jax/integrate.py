@@ -62,6 +62,7 @@ from .solvers import (
 )
 
 RUNNING, BARRIER_CROSSED, DIVERGED, STALLED, MAX_STEPS, INCOMPLETE = 0, 1, 2, 3, 4, 5
+QUADRATURES = ("left", "stages")  # how RK4 integrates an accumulated loss (make_attempt)
 STATUS_NAMES = {
     RUNNING: "completed",
     BARRIER_CROSSED: "barrier_crossed",
@@ -458,7 +459,8 @@ def make_attempt(
         non-finite, so a diverging run's gradient stays finite. RK4's is written by hand
         (:func:`~regionreach_jax.solvers.rk4_adjoint`); the pairs' is autodiff of the step
         recomputed (:func:`~regionreach_jax.solvers.nonfinite_safe`). A ``custom_vjp``:
-        forward mode (``jax.jvp``) needs ``False``, plain autodiff.
+        forward mode (``jax.jvp``) needs ``False``, plain autodiff. With it RK4 runs its
+        stage loop whatever ``options.rk4_stages`` says (the reverse pass is the loop's).
       dense_output: also return what the adaptive pair's interpolant needs (see below).
 
     Returns:
@@ -478,8 +480,8 @@ def make_attempt(
     tableau = SOLVERS[cfg.integrator]
     control = cfg.control
     last_save = num_blocks(cfg)
-    if quadrature not in ("left", "stages"):
-        raise ValueError(f"quadrature: 'left' or 'stages', got {quadrature!r}")
+    if quadrature not in QUADRATURES:
+        raise ValueError(f"quadrature: expected one of {QUADRATURES}, got {quadrature!r}")
     # With the stages, the loss rides along as extra state components (so the pair's order,
     # not a left-point rule, sets its quadrature error), left out of the error test (so
     # accumulating a loss never changes the steps).

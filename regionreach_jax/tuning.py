@@ -69,7 +69,7 @@ TRANSFORMS = ("log", "linear")
 
 
 LOSS_KINDS = ("weighted", "claims")
-QUADRATURES = ("left", "stages")
+_TEXT_LOSS_KEYS = ("kind", "quadrature")  # [loss] keys that take a string, not a number
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,8 +102,8 @@ class LossSettings:
     def __post_init__(self):
         if self.kind not in LOSS_KINDS:
             raise ValueError(f"loss.kind: {self.kind!r} is not one of {LOSS_KINDS}")
-        if self.quadrature not in QUADRATURES:
-            raise ValueError(f"loss.quadrature: {self.quadrature!r} is not one of {QUADRATURES}")
+        if self.quadrature not in integrate.QUADRATURES:
+            raise ValueError(f"loss.quadrature: {self.quadrature!r} is not one of {integrate.QUADRATURES}")
         for name in ("violation", "velocity", "effort", "safety", *CLAIM_MARGINS):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"loss.{name}: must be >= 0, got {getattr(self, name)}")
@@ -527,11 +527,11 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
     loss_table = _require_table(data, "loss")
     _known(loss_table, {f.name for f in dataclasses.fields(LossSettings)}, "loss")
     for key, value in loss_table.items():
-        if key not in ("kind", "quadrature") and not (
+        if key not in _TEXT_LOSS_KEYS and not (
             isinstance(value, (int, float)) and not isinstance(value, bool)
         ):
             raise ValueError(f"loss.{key}: expected a number, got {value!r}")
-    loss = LossSettings(**{k: v if k in ("kind", "quadrature") else float(v) for k, v in loss_table.items()})
+    loss = LossSettings(**{k: v if k in _TEXT_LOSS_KEYS else float(v) for k, v in loss_table.items()})
 
     opt = _require_table(data, "optimizer")
     _known(opt, {"name", "learning_rate", "schedule", "clip_norm", "steps"}, "optimizer")

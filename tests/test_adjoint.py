@@ -12,7 +12,7 @@ import pytest
 from conftest import in_escape_band
 
 import regionreach_jax as rr
-from regionreach_jax import integrate, solvers
+from regionreach_jax import integrate, regions, solvers
 from regionreach_jax import population as pop
 from regionreach_jax import tuning as tune_lib
 
@@ -202,18 +202,12 @@ def test_the_left_point_loss_is_the_sum_over_steps_of_its_rates(near_run):
         d = np.linalg.norm(x[k, i] - x[k, j], axis=-1)
         soft = -w * np.log(np.sum(np.exp(-d / w)))
         near += np.exp((r - soft) / w)  # (1/dt) ∫ ... dt, each step dt long
-        xd0 = np.asarray(regions_velocity(cfg, params, t[k]))
+        xd0 = np.asarray(regions.reference_state(cfg.reference, params.reference, jnp.asarray(t[k]))[1])
         excess = np.maximum(0.0, np.linalg.norm(v[k] - xd0, axis=-1) - tol) / tol
         if t[k] >= 0.4 - 0.2 - 0.5 * cfg.dt:
             matching += cfg.dt / 0.2 * np.sum(excess**2)
     assert left["near"] == pytest.approx(near, rel=1e-10)
     assert left["matching"] == pytest.approx(matching, rel=1e-10, abs=1e-15)
-
-
-def regions_velocity(cfg, params, t):
-    from regionreach_jax import regions
-
-    return regions.reference_state(cfg.reference, params.reference, jnp.asarray(t))[1]
 
 
 def test_the_left_point_error_is_the_trapezoid_end_correction(near_run):
@@ -234,3 +228,12 @@ def test_the_left_point_error_is_the_trapezoid_end_correction(near_run):
     assert difference == pytest.approx(predicted, rel=3e-2)
     shift = settings.softmin_width * abs(np.log(left["near"] / stages["near"]))
     assert 1e-5 < shift < 1e-3
+
+
+def test_an_unknown_quadrature_is_named():
+    data = {"base": "paper", "parameters": {"gains.K": {}}, "loss": {"quadrature": "midpoint"}}
+    with pytest.raises(ValueError, match=r"loss.quadrature: 'midpoint' is not one of \('left', 'stages'\)"):
+        tune_lib.parse_tune(data)
+    scenario = rr.preset("paper").replace(t_final=0.01)
+    with pytest.raises(ValueError, match="quadrature: expected one of"):
+        integrate.make_attempt(scenario.config(), quadrature="midpoint")
