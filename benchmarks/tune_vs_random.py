@@ -23,7 +23,12 @@ rerun by ``simulate`` over 30 s; the best claims loss (for (a), of its 16 best-r
 measured after the budget); the best velocity error among claim-meeting members; the
 rollouts used and the wall time.
 
-    python benchmarks/tune_vs_random.py --tune sweeps/tune_paper.toml --budget 60 240 [--json PATH]
+    python benchmarks/tune_vs_random.py --tune sweeps/tune_paper.toml --budget 60 240 [--seeds K]
+        [--json PATH]
+
+Every method is randomised (its draws, its search), and one run is one draw: with
+``--seeds K`` each (method, budget) runs K times with seeds offset by ``0..K-1`` and the
+summary gives the median best loss, its min-max and how many runs met the claims.
 """
 
 from __future__ import annotations
@@ -58,6 +63,7 @@ from timing import write_json  # noqa: E402
 
 DTYPE = jnp.float64
 RANKED = 16  # random members whose claims loss is measured after the budget
+SEED_STRIDE = 1000  # seed offsets k of methods that draw consecutive seeds start k * this apart
 
 
 def _random_rows(spec, budget_s: float, chunk: int, seed0: int) -> tuple[list[dict], int]:
@@ -89,6 +95,7 @@ def _at_30s(spec, values: dict, member: int) -> bool:
 
 
 def random_search(spec, budget_s, chunk, seed=1000) -> dict:
+    """(a); chunk ``c`` draws with seed ``seed + c``."""
     t0 = time.perf_counter()
     rows, rollouts = _random_rows(spec, budget_s, chunk, seed)
     wall = time.perf_counter() - t0
@@ -161,13 +168,18 @@ def screen_refine(spec, budget_s, members, chunk, seed=2000) -> dict:
     return _descend(spec, _values_of_rows(spec, ranked), remaining, t0, "screen+refine", rollouts)
 
 
-def tuner(spec, budget_s, members, popsize) -> dict:
+def tuner(spec, budget_s, members, popsize, offset=0) -> dict:
     """(e) the tuner's default: ``regionreach tune`` with its CMA-ES search (as many
     rollouts as the budget allows, the tune file's ``stop_when_met``), then the gradient
     refinement of its best ``members`` in what is left of the budget."""
     t0 = time.perf_counter()
     population = tune_lib.dataclasses.replace(
-        spec.population, search="cma-es", top=members, screen=10**7, popsize=popsize
+        spec.population,
+        search="cma-es",
+        top=members,
+        screen=10**7,
+        popsize=popsize,
+        seed=spec.population.seed + offset,
     )
     spec = tune_lib.dataclasses.replace(spec, population=population)
     result = pop.tune(spec, steps=10**6, budget_s=budget_s, dtype=DTYPE, finish=False)
@@ -210,6 +222,28 @@ def cma_es(spec, budget_s, popsize, seed=3000) -> dict:
     }
 
 
+def _summary(rows: list[dict]) -> list[dict]:
+    """Per (method, budget): the median best loss over the seeds, its min-max, and how many
+    runs met the claims at the horizon and at 30 s."""
+    out = []
+    for key in dict.fromkeys((row["method"], row["budget_s"]) for row in rows):
+        group = [row for row in rows if (row["method"], row["budget_s"]) == key]
+        losses = [row["best_loss"] for row in group]
+        out.append(
+            {
+                "method": key[0],
+                "budget_s": key[1],
+                "runs": len(group),
+                "best_loss_median": float(np.median(losses)),
+                "best_loss_min": float(np.min(losses)),
+                "best_loss_max": float(np.max(losses)),
+                "met_claims": sum(bool(row["met_claims"]) for row in group),
+                "met_claims_30s": sum(bool(row["met_claims_30s"]) for row in group),
+            }
+        )
+    return out
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tune", type=pathlib.Path, required=True, help="a tune file (its parameter space)")
@@ -225,58 +259,74 @@ def main(argv=None) -> dict:
         default=["random", "gradient", "screen+refine", "cma-es", "tuner"],
         choices=["random", "gradient", "screen+refine", "cma-es", "tuner"],
     )
+    parser.add_argument(
+        "--seeds", type=int, default=1, help="runs per method and budget, seeds offset 0..K-1"
+    )
     parser.add_argument("--json", type=pathlib.Path)
-    parser.add_argument("--one", nargs=2, help=argparse.SUPPRESS)  # child process: METHOD BUDGET
+    parser.add_argument("--one", nargs=3, help=argparse.SUPPRESS)  # child process: METHOD BUDGET OFFSET
     args = parser.parse_args(argv)
     spec = tune_lib.load_tune(args.tune)
     if spec.population is None:
         spec = tune_lib.dataclasses.replace(spec, population=tune_lib.Population(size=args.members))
     if args.one:
         method, budget = args.one[0], float(args.one[1])
+        k = int(args.one[2])  # seed offset: chunks of random seeds lie SEED_STRIDE apart
         if method == "random":
-            row = random_search(spec, budget, args.chunk)
+            row = random_search(spec, budget, args.chunk, 1000 + SEED_STRIDE * k)
         elif method == "gradient":
-            row = gradient(spec, budget, args.members)
+            row = gradient(spec, budget, args.members, SEED_STRIDE * k)
         elif method == "cma-es":
-            row = cma_es(spec, budget, args.popsize)
+            row = cma_es(spec, budget, args.popsize, 3000 + k)
         elif method == "tuner":
-            row = tuner(spec, budget, args.members, args.popsize)
+            row = tuner(spec, budget, args.members, args.popsize, k)
         else:
-            row = screen_refine(spec, budget, args.members, args.chunk)
-        print(json.dumps(row))
+            row = screen_refine(spec, budget, args.members, args.chunk, 2000 + SEED_STRIDE * k)
+        print(json.dumps(row | {"seed_offset": k}))
         return {}
     rows = []
     print(f"{args.tune}: {len(pop.entries(spec))} entries, horizon {spec.base.data['t_final']} s")
-    head = f"{'method':<15}{'budget s':>9}{'wall s':>8}{'rollouts':>10}{'best loss':>11}"
+    head = f"{'method':<15}{'budget s':>9}{'seed':>5}{'wall s':>8}{'rollouts':>10}{'best loss':>11}"
     print(head + f"{'met':>6}{'met 30 s':>9}{'best v err':>11}")
-    for budget in args.budget:
-        for method in args.methods:
-            command = [sys.executable, __file__, "--tune", str(args.tune), "--one", method, str(budget)]
-            command += [
-                "--members",
-                str(args.members),
-                "--chunk",
-                str(args.chunk),
-                "--popsize",
-                str(args.popsize),
-            ]
-            done = subprocess.run(command, capture_output=True, text=True)
-            if done.returncode != 0:
-                raise RuntimeError(f"{method} at {budget} s failed:\n{done.stderr[-3000:]}")
-            row = json.loads(done.stdout.strip().splitlines()[-1])
-            row["budget_s"] = budget
-            rows.append(row)
-            error = row["best_velocity_error"]
+    runs = [(b, k, m) for b in args.budget for k in range(args.seeds) for m in args.methods]
+    for budget, k, method in runs:  # the methods interleaved within each seed
+        command = [sys.executable, __file__, "--tune", str(args.tune), "--one", method, str(budget), str(k)]
+        command += [
+            "--members",
+            str(args.members),
+            "--chunk",
+            str(args.chunk),
+            "--popsize",
+            str(args.popsize),
+        ]
+        done = subprocess.run(command, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{method} at {budget} s failed:\n{done.stderr[-3000:]}")
+        row = json.loads(done.stdout.strip().splitlines()[-1])
+        row["budget_s"] = budget
+        rows.append(row)
+        error = row["best_velocity_error"]
+        print(
+            f"{row['method']:<15}{budget:>9.0f}{k:>5}{row['wall_s']:>8.0f}{row['rollouts']:>10}"
+            f"{row['best_loss']:>11.4g}{str(row['met_claims']):>6}{str(row['met_claims_30s']):>9}"
+            f"{error if error is None else round(error, 4)!s:>11}",
+            flush=True,
+        )
+    summary = _summary(rows)
+    if args.seeds > 1:
+        head = f"\n{'method':<15}{'budget s':>9}{'runs':>5}{'median loss':>13}{'min-max':>20}"
+        print(head + f"{'met':>6}{'met 30 s':>9}")
+        for s in summary:
+            spread = f"{s['best_loss_min']:.3g}-{s['best_loss_max']:.3g}"
             print(
-                f"{row['method']:<15}{budget:>9.0f}{row['wall_s']:>8.0f}{row['rollouts']:>10}"
-                f"{row['best_loss']:>11.4g}{str(row['met_claims']):>6}{str(row['met_claims_30s']):>9}"
-                f"{error if error is None else round(error, 4)!s:>11}",
-                flush=True,
+                f"{s['method']:<15}{s['budget_s']:>9.0f}{s['runs']:>5}{s['best_loss_median']:>13.4g}"
+                f"{spread:>20}{s['met_claims']:>6}{s['met_claims_30s']:>9}"
             )
     result = {
         "tune": str(args.tune),
         "members": args.members,
+        "seeds": args.seeds,
         "rows": rows,
+        "summary": summary,
         "machine": {
             "cpus": os.cpu_count(),
             "devices": len(jax.local_devices()),
