@@ -298,8 +298,8 @@ class Engine:
         lanes = size * self.per_member
         devices = jax.local_devices()[:lanes]
         per_device = -(-lanes // len(devices))
-        block = spec.population.block_size if spec.population else 8
-        self.block_size = min(block, per_device)
+        chosen = spec.population.block_size if spec.population else None
+        self.block_size = min(chosen, per_device) if chosen else ensemble.member_block(per_device)
         per_device = -(-per_device // self.block_size) * self.block_size
         self.size, self.lanes, self.padded = size, lanes, per_device * len(devices)
         self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))

@@ -399,7 +399,7 @@ class Population:
     top: int = 8
     rank_by: str = "claims"
     stop_when_met: int = 0
-    block_size: int = 8
+    block_size: int | None = None  # members a device steps together (None: the sweeps')
     screen: int = 0  # > 0: first a search of this many rollouts, then refine its top
     search: str = SEARCHES[0]  # the search: "cma-es" or "random" (a random sweep)
     popsize: int = 32  # CMA-ES members a generation (one batched forward rollout)
@@ -431,6 +431,9 @@ def _parse_population(table: dict, base_dir) -> Population | None:
     numbers = {}
     for name in ("seed", "top", "stop_when_met", "block_size", "screen", "popsize"):
         value = table.get(name, getattr(Population, name))
+        if name == "block_size" and value is None:  # not given: the sweeps' (ensemble.member_block)
+            numbers[name] = None
+            continue
         least = {"seed": 0, "stop_when_met": 0, "screen": 0, "popsize": 4}.get(name, 1)
         if not isinstance(value, int) or isinstance(value, bool) or value < least:
             raise ValueError(f"population.{name}: expected an integer >= {least}, got {value!r}")

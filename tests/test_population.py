@@ -100,6 +100,10 @@ def test_init_from_takes_the_top_rows_of_a_sweep(tmp_path):
             {"population": {"size": 0, "screen": 64, "popsize": 3}},
             r"population.popsize: expected an integer >= 4",
         ),
+        (
+            {"population": {"size": 4, "block_size": 0}},
+            r"population.block_size: expected an integer >= 1, got 0",
+        ),
         ({"loss": {"margin_distance": -0.1}}, r"loss.margin_distance: must be >= 0"),
         ({"loss": {"margin_spacing": -1.0}}, r"loss.margin_spacing: must be >= 0"),
         ({"loss": {"kind": "fancy"}}, r"loss.kind: 'fancy' is not one of"),
@@ -116,6 +120,23 @@ def test_init_from_takes_the_top_rows_of_a_sweep(tmp_path):
 def test_bad_population_settings_get_clear_errors(extra, message):
     with pytest.raises(ValueError, match=message):
         tune_lib.parse_tune(tune_data(**extra))
+
+
+def test_the_member_block_is_the_files_or_the_sweeps():
+    """A file's block_size is kept (at most a device's share); without one the tuner steps
+    members in the sweeps' blocks (``ensemble.member_block``: 32 on a CPU, a GPU's whole share)."""
+    from regionreach_jax import ensemble
+
+    def share(members):  # members per device, as the engine splits them
+        return -(-members // min(len(jax.local_devices()), members))
+
+    unset = tune_data(population={"size": 80})
+    del unset["population"]["block_size"]
+    spec = tune_lib.parse_tune(unset)
+    assert spec.population.block_size is None
+    expected = ensemble.member_block(share(80))
+    assert pop.Engine(spec, 80, jnp.float64).block_size == expected == min(ensemble.MEMBER_BLOCK, share(80))
+    assert pop.Engine(tune_lib.parse_tune(tune_data()), 3, jnp.float64).block_size == min(2, share(3))
 
 
 def test_bad_starting_tables_get_clear_errors(tmp_path):
