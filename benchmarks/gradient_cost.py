@@ -63,6 +63,24 @@ RANGES = {  # where the batched row's members are drawn (log-uniform), around th
 }
 
 
+def batched_spec(steps: int, members: int, chunk: int, block_size: int | None = None):
+    """The batched row's tune spec: ``members`` drawn in :data:`RANGES`, the claims loss
+    (``block_size``: the engine's member block; None, the tuner's default)."""
+    from regionreach_jax import tuning as tune
+
+    population = {"size": members} | ({"block_size": block_size} if block_size else {})
+    return tune.parse_tune(
+        {
+            "base": "paper-stabilized",
+            "overrides": {"t_final": steps * 1e-3},
+            "parameters": {k: {"range": RANGES[k]} for k in KEYS},
+            "loss": {"kind": "claims", "window": 0.5},
+            "options": {"checkpoint_every": chunk},
+            "population": population,
+        }
+    )
+
+
 def run_batched(steps: int, members: int, chunk: int, repeats: int) -> dict:
     import jax
 
@@ -70,18 +88,8 @@ def run_batched(steps: int, members: int, chunk: int, repeats: int) -> dict:
     import jax.numpy as jnp
 
     from regionreach_jax import population
-    from regionreach_jax import tuning as tune
 
-    spec = tune.parse_tune(
-        {
-            "base": "paper-stabilized",
-            "overrides": {"t_final": steps * 1e-3},
-            "parameters": {k: {"range": RANGES[k]} for k in KEYS},
-            "loss": {"kind": "claims", "window": 0.5},
-            "options": {"checkpoint_every": chunk},
-            "population": {"size": members},
-        }
-    )
+    spec = batched_spec(steps, members, chunk)
     u = population.to_unconstrained(spec, population.draw(spec, members, 0), jnp.float64)
     engine = population.Engine(spec, members, jnp.float64)
 

@@ -34,24 +34,14 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 
 from regionreach_jax import ensemble, population  # noqa: E402
-from regionreach_jax import tuning as tune  # noqa: E402
 
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
-from gradient_cost import KEYS, RANGES  # noqa: E402
+from gradient_cost import batched_spec  # noqa: E402
 from timing import write_json  # noqa: E402
 
 
 def engine(members: int, steps: int, block: int):
-    spec = tune.parse_tune(
-        {
-            "base": "paper-stabilized",
-            "overrides": {"t_final": steps * 1e-3},
-            "parameters": {k: {"range": RANGES[k]} for k in KEYS},
-            "loss": {"kind": "claims", "window": 0.5},
-            "options": {"checkpoint_every": 200},
-            "population": {"size": members, "block_size": block},
-        }
-    )
+    spec = batched_spec(steps, members, 200, block)
     u = population.to_unconstrained(spec, population.draw(spec, members, 0), jnp.float64)
     return population.Engine(spec, members, jnp.float64), u
 

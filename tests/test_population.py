@@ -134,8 +134,10 @@ def test_the_member_block_is_the_files_or_the_sweeps():
     del unset["population"]["block_size"]
     spec = tune_lib.parse_tune(unset)
     assert spec.population.block_size is None
-    expected = ensemble.member_block(share(80))
-    assert pop.Engine(spec, 80, jnp.float64).block_size == expected == min(ensemble.MEMBER_BLOCK, share(80))
+    assert pop.Engine(spec, 80, jnp.float64).block_size == ensemble.member_block(share(80))
+    assert (
+        ensemble.member_block(40, "cpu") == ensemble.MEMBER_BLOCK and ensemble.member_block(40, "gpu") == 40
+    )
     assert pop.Engine(tune_lib.parse_tune(tune_data()), 3, jnp.float64).block_size == min(2, share(3))
 
 
