@@ -155,7 +155,8 @@ def run_members(
     Returns:
       metrics with a trailing member axis (one entry per member given); with ``stiffness``
       also ``stiffness_hint``, ``dt`` times the Jacobian's estimated spectral radius at each
-      member's last good state (:func:`integrate.stiffness_hint`).
+      member's last good state (:func:`integrate.stiffness_hint`; NaN for every member when
+      none diverged or crossed the barrier).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     mesh, size, block = _member_layout(batch, block_size)
@@ -170,7 +171,11 @@ def run_members(
             break
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
     if stiffness:
-        summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
+        status = np.asarray(carry.monitors.status)[:batch]
+        if np.isin(status, (integrate.DIVERGED, integrate.BARRIER_CROSSED)).any():
+            summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
+        else:  # no stop to explain: spare the hint's compile (3 s)
+            summary["stiffness_hint"] = np.full(size, np.nan)
     return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
 
 

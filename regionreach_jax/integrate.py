@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 from collections.abc import Callable
 
 import jax
@@ -971,7 +972,7 @@ def solve(
     return jax.lax.scan(chunk, carry, None, length=chunks)[0]
 
 
-def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int = 20, seed: int = 0):
+def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int = 20):
     """``dt`` times an estimate of the spectral radius of the closed loop's Jacobian at the
     carried (last good) state, ``[*B]``: power iteration with ``jax.jvp``.
 
@@ -988,11 +989,13 @@ def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int
             sum(jnp.sum(leaf**2, axis=tuple(range(leaf.ndim - num_batch))) for leaf in jax.tree.leaves(tree))
         )
 
+    # The start vector: entries spread over [-0.5, 0.5) by the golden ratio's multiples, one
+    # index across every leaf (so no leaf repeats another's). Sampled normals cost more to
+    # compile than the power iteration (measured: 6.1 s of 6.9, the normal's inverse erf
+    # inlined per leaf); any vector not orthogonal to the dominant eigenvector will do.
     leaves, treedef = jax.tree.flatten(carry.state)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    v = jax.tree.unflatten(
-        treedef, [jax.random.normal(k, leaf.shape, leaf.dtype) for k, leaf in zip(keys, leaves)]
-    )
+    offsets = itertools.accumulate((leaf.size for leaf in leaves), initial=0)
+    v = jax.tree.unflatten(treedef, [_spread(leaf, start) for leaf, start in zip(leaves, offsets)])
 
     def power(_, pair):
         v, _ = pair
@@ -1005,4 +1008,10 @@ def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int
     return cfg.dt * radius
 
 
-stiffness_hint_jit = jax.jit(stiffness_hint, static_argnames=("cfg", "iterations", "seed"))
+stiffness_hint_jit = jax.jit(stiffness_hint, static_argnames=("cfg", "iterations"))
+
+
+def _spread(leaf, start: int):
+    """``leaf``-shaped entries ``frac((start + k) / golden ratio) - 1/2``, ``k`` its flat index."""
+    index = start + jnp.arange(leaf.size, dtype=leaf.dtype).reshape(leaf.shape)
+    return jnp.mod(index * 0.6180339887498949, 1.0) - 0.5

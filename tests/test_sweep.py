@@ -290,6 +290,25 @@ def test_killed_sweep_resumes_without_losing_or_repeating(tmp_path):
 KAPPA = "modifications.estimator_kappa"
 
 
+def test_a_recheck_with_no_rk4_stop_skips_the_stiffness_hint(monkeypatch):
+    """With nothing to explain, the hint (a 2-3 s compile) is not computed at all."""
+    from regionreach_jax import integrate
+
+    def fail(*args, **kwargs):
+        raise AssertionError("stiffness hint computed although no member stopped")
+
+    monkeypatch.setattr(integrate, "stiffness_hint_jit", fail)
+    data = {
+        "base": "paper-stabilized",
+        "mode": "zip",
+        "overrides": {"t_final": 0.3, "gains.K": [3.0, 3.0], "gains.Gamma": [1.0, 1.0, 1.0, 1.0]},
+        "axes": {"gains.beta0": {"values": [1.0, 2.0]}},
+    }
+    rows = sw.sweep(sw.with_recheck(sw.parse_sweep(data)), progress=False)
+    assert [row["status"] for row in rows] == ["completed", "completed"]
+    assert [row["stiffness_hint"] for row in rows] == [None, None]
+
+
 def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys):
     """A stiff member that RK4 calls diverged is rerun adaptively and completes; its RK4
     verdict stays in rk4_status, the summary counts the change, and plot-sweep rings it."""
