@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .ensemble import default_chunk_size, member_block
+from .ensemble import default_chunk_size, member_block, queue_block
 
 if TYPE_CHECKING:  # annotations only: the sweep file sits above its storage
     from .sweeps import SweepSpec
@@ -80,16 +80,17 @@ def host_devices() -> dict:
     return {"backend": jax.default_backend(), "local_devices": len(jax.local_devices())}
 
 
-def device_layout(chunk: int, backend: str, local_devices: int) -> dict:
+def device_layout(chunk: int, backend: str, local_devices: int, recheck: bool = False) -> dict:
     """How :func:`run_members` lays a chunk of ``chunk`` members out on ``local_devices``
     devices: the width of the member blocks one device steps together (what changes the
-    compiled program, and so the last digit of some results)."""
+    compiled program, and so the last digit of some results); with ``recheck``, also the
+    recheck queue's (:func:`run_queue`)."""
     per_device = -(-chunk // min(local_devices, chunk))
-    return {
-        "backend": backend,
-        "local_devices": local_devices,
-        "member_block": member_block(per_device, backend),
-    }
+    block = member_block(per_device, backend)
+    layout = {"backend": backend, "local_devices": local_devices, "member_block": block}
+    if recheck:
+        layout["queue_block"] = queue_block(block, backend)
+    return layout
 
 
 def _hash(text: str) -> str:
@@ -254,7 +255,8 @@ def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None,
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
     devices = devices or host_devices()
     chunk = chunk_size_for(spec, chunk_size, devices["local_devices"], devices["backend"])
-    wanted = folder_state(spec, chunk, dtype_name, device_layout(chunk, **devices))
+    layout = device_layout(chunk, **devices, recheck=spec.recheck is not None)
+    wanted = folder_state(spec, chunk, dtype_name, layout)
     out = pathlib.Path(out_dir)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     if not publish(out / STATE_FILE, json.dumps(wanted, indent=1)):

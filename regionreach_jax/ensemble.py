@@ -53,6 +53,11 @@ MEMBER_BLOCKS = {"cpu": MEMBER_BLOCK}
 of a chunk as one block: its cost is per kernel launch, and a loop over blocks only
 multiplies the launches. ``REGIONREACH_MEMBER_BLOCK=K`` overrides it (recorded in the
 sweep's device layout, so a folder is never continued with another block)."""
+QUEUE_BLOCK = 16
+"""Member block of :func:`run_queue` on a CPU. The queue packs its running members into each
+device's first blocks, so a narrower block lets a member left running alone step 16 lanes,
+not 32 (measured, 64 slots on 2 cores, warm: the stabilised sweep's 131 RK4 stops 19.5 s at
+16, 26.7 s at 8, 31.8 s at 32; 64 literal escapes 4.8, 4.8, 5.8 s)."""
 
 
 def member_block(per_device: int, backend: str | None = None) -> int:
@@ -66,6 +71,14 @@ def member_block(per_device: int, backend: str | None = None) -> int:
     else:
         block = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
     return max(1, min(block, per_device))
+
+
+def queue_block(per_device: int, backend: str | None = None) -> int:
+    """:func:`run_queue`'s member block on ``backend``: :data:`QUEUE_BLOCK` on a CPU, as
+    :func:`member_block` elsewhere (``REGIONREACH_MEMBER_BLOCK`` overrides both)."""
+    if (backend or jax.default_backend()) != "cpu" or os.environ.get("REGIONREACH_MEMBER_BLOCK"):
+        return member_block(per_device, backend)
+    return max(1, min(QUEUE_BLOCK, per_device))
 
 
 def _is_member_leaf(leaf) -> bool:
@@ -167,7 +180,7 @@ def run_members(
     for _ in range(-(-total // blocks)):
         carry = _ensemble_segment(params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
         # Reading the flags blocks: no pile-up of dispatched segments.
-        if bool(jnp.all(integrate.finished(cfg, carry))):
+        if _finished(cfg, carry).all():
             break
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
     if stiffness:
@@ -179,13 +192,16 @@ def run_members(
     return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
 
 
-def _member_layout(batch: int, block_size: int | None = None):
+def _member_layout(batch: int, block_size: int | None = None, queue: bool = False):
     """``(mesh, size, block)`` for ``batch`` members: the local devices (one member each if
     fewer), ``size`` members in all (padded to whole blocks on every device), ``block`` per
-    member block."""
+    member block (default :func:`member_block`, or :func:`queue_block` for a ``queue``)."""
     devices = jax.local_devices()[:batch]  # fewer members than devices: one each
     per_device = -(-batch // len(devices))
-    block = min(block_size, per_device) if block_size else member_block(per_device)
+    if block_size:
+        block = min(block_size, per_device)
+    else:
+        block = queue_block(per_device) if queue else member_block(per_device)
     per_device = -(-per_device // block) * block
     return jax.sharding.Mesh(np.array(devices), ("members",)), per_device * len(devices), block
 
@@ -207,34 +223,70 @@ def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
     )
 
 
-@jax.jit
 def _take_members(params: Params, members) -> Params:
-    """``params`` of the members ``members`` (indices along the member axis)."""
-    return jax.tree.map(lambda leaf: leaf[..., members] if _is_member_leaf(leaf) else leaf, params)
+    """``params`` of the members ``members`` (indices along the member axis), gathered on the
+    host: a few small arrays, where a jitted gather was a compile of its own (0.3-0.5 s)."""
+    return jax.tree.map(
+        lambda leaf: np.asarray(leaf)[..., members] if _is_member_leaf(leaf) else leaf, params
+    )
 
 
-@jax.jit
-def _refilled(fresh: integrate.Carry, carry: integrate.Carry, slots) -> integrate.Carry:
-    """``carry`` with the member slots ``slots`` (a mask) restarted from ``fresh``."""
-    return jax.tree.map(lambda a, b: jnp.where(slots, a, b), fresh, carry)
+def _arranged(fresh: integrate.Carry, carry: integrate.Carry, source) -> integrate.Carry:
+    """Slot ``i`` of the result holds ``carry``'s slot ``source[i]``, or ``fresh``'s slot ``i``
+    where ``source[i] < 0`` (a member starting there, or an empty slot); on the host, in the
+    carry's own layout (another sharding would compile the segment again)."""
+
+    def arrange(new, old):
+        moved = np.where(
+            source >= 0, np.take(np.asarray(old), np.maximum(source, 0), axis=-1), np.asarray(new)
+        )
+        return jax.device_put(moved, old.sharding)
+
+    return jax.tree.map(arrange, fresh, carry)
+
+
+def _finished(cfg: Config, carry: integrate.Carry) -> np.ndarray:
+    """:func:`integrate.finished` on the host (the eager version compiled three tiny programs)."""
+    status, next_save = np.asarray(carry.monitors.status), np.asarray(carry.clock.next_save)
+    return (status != integrate.RUNNING) | (next_save > integrate.num_blocks(cfg))
+
+
+def _packed_slots(count: int, devices: int, per_device: int) -> np.ndarray:
+    """Slots of ranks ``0 .. count-1``: dealt round the devices, each device's from its first
+    slot on. Running members then fill a device's first member blocks; the blocks behind
+    hold only finished slots and skip their attempts."""
+    rank = np.arange(count)
+    return (rank % devices) * per_device + rank // devices
 
 
 def run_queue(
-    cfg: Config, params: Params, *, slots: int, segments: int = 10, active: int | None = None
+    cfg: Config,
+    params: Params,
+    *,
+    slots: int,
+    segments: int = 10,
+    active: int | None = None,
+    block_size: int | None = None,
 ) -> dict:
     """:func:`run_members` for members whose costs differ widely (the adaptive recheck):
-    ``slots`` member slots step at a time, and a slot whose member has finished takes the next
-    waiting member at the next segment's end, so a member block costs about its members'
-    mean, not its slowest member (a block of 32 costs what its slowest member does).
+    ``slots`` member slots step at a time, ``block_size`` (default :func:`queue_block`) in
+    each member block. At each segment's end a slot whose member has finished takes the next
+    waiting member, and the running members are packed into each device's first blocks, so
+    a block costs about its members' mean, not its slowest member, and a member left running
+    alone steps one narrow block, not a wide one.
 
     Each member takes the steps of its own run whatever its slot and its block-mates, so the
     metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     active = batch if active is None else active
-    mesh, size, block = _member_layout(min(slots, active), None)
+    mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
+    devices = mesh.devices.size
     waiting = list(range(active))
-    member_of = np.array([waiting.pop(0) if waiting else -1 for _ in range(size)])
+    member_of = np.full(size, -1)
+    first = waiting[:size]
+    member_of[_packed_slots(len(first), devices, size // devices)] = first
+    del waiting[: len(first)]
     slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
     carry = _started(cfg, slot_params, member_of < 0, mesh)
     total = integrate.num_blocks(cfg)
@@ -242,20 +294,28 @@ def run_queue(
     results: dict[int, dict] = {}
     while len(results) < active:
         carry = _ensemble_segment(slot_params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
-        done = np.asarray(integrate.finished(cfg, carry)) & (member_of >= 0)
+        done = _finished(cfg, carry) & (member_of >= 0)
         if not done.any():
             continue
         summary = jax.tree.map(np.asarray, metrics.summarize_jit(slot_params, carry, cfg=cfg))
         for slot in np.flatnonzero(done):
             results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
-            member_of[slot] = waiting.pop(0) if waiting else -1
-        refill = done & (member_of >= 0)
-        if refill.any():
-            slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-            fresh = _started(cfg, slot_params, member_of < 0, mesh)
-            restarted = _refilled(fresh, carry, jnp.asarray(refill))
-            # Keep the carry's layout: another sharding would compile the segment again.
-            carry = jax.tree.map(lambda new, old: jax.device_put(new, old.sharding), restarted, carry)
+        if len(results) == active:
+            break
+        # Running members first (in slot order), then the next waiting ones, packed.
+        running = np.flatnonzero((member_of >= 0) & ~done)
+        starting = waiting[: size - len(running)]
+        del waiting[: len(starting)]
+        where = _packed_slots(len(running) + len(starting), devices, size // devices)
+        source = np.full(size, -1)
+        source[where[: len(running)]] = running
+        new_member_of = np.full(size, -1)
+        new_member_of[where[: len(running)]] = member_of[running]
+        new_member_of[where[len(running) :]] = starting
+        member_of = new_member_of
+        slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+        fresh = _started(cfg, slot_params, member_of < 0, mesh)
+        carry = _arranged(fresh, carry, source)
     return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
 
 
@@ -300,6 +360,8 @@ __all__ = [
     "MEMBER_BLOCKS",
     "CHUNK_CAPS",
     "member_block",
+    "QUEUE_BLOCK",
+    "queue_block",
     "run_members",
     "run_queue",
     "stack_members",

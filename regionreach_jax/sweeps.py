@@ -423,7 +423,8 @@ def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError(f"{out} is a float64 sweep: enable jax_enable_x64 before running its chunks")
     chunk = state["chunk_size"]
-    check_state(state, folder_state(spec, chunk, dtype.name, device_layout(chunk, **host_devices())), out)
+    layout = device_layout(chunk, **host_devices(), recheck=spec.recheck is not None)
+    check_state(state, folder_state(spec, chunk, dtype.name, layout), out)
     _inject_fault(chunk_id)
     indices = chunk_members(chunk_id, chunk, spec.num_members)
     start = time.perf_counter()

@@ -142,8 +142,14 @@ def test_member_blocks_per_backend_and_the_override(monkeypatch):
     assert ensemble.member_block(10, "cpu") == 10  # never wider than a device's share
     assert ensemble.member_block(512, "gpu") == 512  # an accelerator steps its whole share at once
     assert chunks.device_layout(1024, "gpu", 2)["member_block"] == 512
+    # The recheck queue's narrower block on a CPU; a layout records it only for a recheck.
+    assert ensemble.queue_block(32, "cpu") == ensemble.QUEUE_BLOCK < ensemble.MEMBER_BLOCK
+    assert ensemble.queue_block(512, "gpu") == 512 and ensemble.queue_block(4, "cpu") == 4
+    assert "queue_block" not in chunks.device_layout(1024, "cpu", 2)
+    assert chunks.device_layout(1024, "cpu", 2, recheck=True)["queue_block"] == ensemble.QUEUE_BLOCK
     monkeypatch.setenv("REGIONREACH_MEMBER_BLOCK", "8")
     assert ensemble.member_block(512, "gpu") == 8 and chunks.device_layout(64, "cpu", 2)["member_block"] == 8
+    assert ensemble.queue_block(512, "cpu") == 8
     monkeypatch.setenv("REGIONREACH_MEMBER_BLOCK", "zero")
     with pytest.raises(ValueError, match="REGIONREACH_MEMBER_BLOCK: expected a positive integer"):
         ensemble.member_block(4, "cpu")

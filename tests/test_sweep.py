@@ -365,6 +365,15 @@ def test_a_float32_sweep_follows_the_float64_one(mixed_rows):
             assert row32[key] == pytest.approx(row64[key], rel=1e-4), key
 
 
+def test_the_queue_packs_running_members_into_each_devices_first_slots():
+    """Ranks are dealt round the devices, each device filling its slots from the first, so
+    the member blocks behind hold only finished slots (and skip their attempts)."""
+    assert ensemble._packed_slots(5, 2, 8).tolist() == [0, 8, 1, 9, 2]
+    assert ensemble._packed_slots(3, 1, 4).tolist() == [0, 1, 2]
+    slots = ensemble._packed_slots(16, 2, 8)
+    assert sorted(slots.tolist()) == list(range(16))  # a full queue uses every slot once
+
+
 def test_a_recheck_queue_gives_each_member_its_own_run():
     """``run_queue``: 5 members through 2 slots (finished slots refilled at segment ends)
     equal ``run_members`` on all 5 at once, member by member (to round-off, as in
