@@ -998,8 +998,8 @@ def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int
     v = jax.tree.unflatten(treedef, [_spread(leaf, start) for leaf, start in zip(leaves, offsets)])
 
     # J v by a forward difference, one field evaluation per iteration: a jvp compiled 2.2x
-    # the field alone (the hint 3.2 s against 1.6 s), and the hint's few digits need no more. Trip 0 has a zero step: it
-    # evaluates f(y) itself, so that the loop traces the field once.
+    # the field alone (the hint 3.2 s against 1.6 s), and the hint's few digits need no
+    # more. Trip 0 has a zero step: it evaluates f(y) itself, so the field is traced once.
     y = carry.state
     eps = jnp.sqrt(jnp.finfo(carry.clock.t.dtype).eps) * (1.0 + norm(y))
 
