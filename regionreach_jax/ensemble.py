@@ -60,6 +60,13 @@ not 32 (measured, 64 slots on 2 cores, warm: the stabilised sweep's 131 RK4 stop
 16, 26.7 s at 8, 31.8 s at 32; 64 literal escapes 4.8, 4.8, 5.8 s)."""
 
 
+QUEUE_SEGMENT = 2000
+"""Attempts after which a segment of :func:`run_queue` ends even if a member has not reached
+the segment's last save time: a member crawling in time (the literal model's slowest
+escapes take 80,000-160,000 attempts to cover 0.1 s) otherwise held every slot of its
+device until it stopped, finished members waiting unreplaced."""
+
+
 def member_block(per_device: int, backend: str | None = None) -> int:
     """Members stepped together on one device of ``backend`` (default: JAX's), at most
     ``per_device``."""
@@ -94,12 +101,14 @@ def _member_spec(leaf, batched_ints: bool):
     return jax.sharding.PartitionSpec(*([None] * (leaf.ndim - 1)), "members")
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh"))
-def _ensemble_segment(params: Params, carry: integrate.Carry, *, cfg: Config, blocks, block_size, mesh):
+@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "block_size", "mesh", "attempt_cap"))
+def _ensemble_segment(
+    params: Params, carry: integrate.Carry, *, cfg: Config, blocks, block_size, mesh, attempt_cap=None
+):
     """``blocks`` saved blocks of a member-minor ensemble: each device steps its own members
     (``shard_map``: no collective, so a device whose members have all stopped skips ahead on
     its own), ``block_size`` members at a time (``lax.map`` over member blocks)."""
-    segment = integrate.make_segment(cfg, blocks, save=False)
+    segment = integrate.make_segment(cfg, blocks, save=False, attempt_cap=attempt_cap)
 
     def local(params, carry):
         size = carry.monitors.status.shape[-1]
@@ -293,7 +302,8 @@ def run_queue(
     blocks = -(-total // min(segments, total))
     results: dict[int, dict] = {}
     while len(results) < active:
-        carry = _ensemble_segment(slot_params, carry, cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
+        options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
+        carry = _ensemble_segment(slot_params, carry, **options)
         done = _finished(cfg, carry) & (member_of >= 0)
         if not done.any():
             continue

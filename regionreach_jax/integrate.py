@@ -24,7 +24,8 @@ share the monitors, events and saves:
   inside the step on the cubic Hermite interpolant of the positions) or divergence (a state
   entry non-finite or above ``divergence_threshold``), with the robots involved;
 * adaptive only: ``stalled`` when the controller's step falls below ``dt_min`` (how a
-  finite-time escape shows), ``max_steps`` when the attempt budget runs out first.
+  finite-time escape shows), ``max_steps`` when the attempt budget runs out first (or, with
+  ``escape_windows``, when the run's pace says it would, many times over).
 
 After an event the state is frozen at the last good step (a ``where``, so it works under
 ``jit`` and ``vmap``): one member's failure never turns into NaN elsewhere.
@@ -143,12 +144,16 @@ class EscapeWatch:
         before.
       projected: the windows' advances continued geometrically: the time the run approaches
         (NaN until a window shrinks; at a ``dt_min`` stall, the time reached).
+      slow: consecutive windows whose pace (time per accepted step) would need more than
+        :data:`PACE_MARGIN` times the attempts left to reach ``t_final`` (``None``: not
+        watched); see :func:`out_of_pace`.
     """
 
     mark: jax.Array
     advance: jax.Array
     shrinking: jax.Array
     projected: jax.Array
+    slow: jax.Array | None = None
 
 
 ESCAPE_RATIO = 0.9
@@ -160,6 +165,11 @@ the vector field passes in one or two (measured: one, on the stabilised sweep's 
 a run that cannot take a step above ``dt_min`` step after step is escaping or too stiff."""
 ESCAPE_FIRST_WINDOW = 512
 """Windows ending before this many accepted steps never count: the start's transients."""
+PACE_MARGIN = 10.0
+"""A run whose last windows' pace projects more than this many times its attempts left
+before ``t_final`` stops as ``max_steps`` at once instead of crawling through its budget
+(measured: a literal-model member at steps of 7e-8 s, 500,000 attempts to reach 0.98 s of
+10, took 94 % of its 1024-member recheck); a margin, as the pace may still pick up."""
 
 
 def watch_escape(watch: EscapeWatch, steps, t_new, accept, windows: int, t_final):
@@ -174,7 +184,8 @@ def watch_escape(watch: EscapeWatch, steps, t_new, accept, windows: int, t_final
     counts = at_mark & (steps >= ESCAPE_FIRST_WINDOW)
     shrinks = counts & (ratio < ESCAPE_RATIO)
     projected = t_new + covered * ratio / (1.0 - ratio)
-    watch = EscapeWatch(
+    watch = dataclasses.replace(
+        watch,
         mark=jnp.where(at_mark, t_new, watch.mark),
         advance=jnp.where(at_mark, covered, watch.advance),
         shrinking=jnp.where(counts, jnp.where(shrinks, watch.shrinking + 1, 0), watch.shrinking),
@@ -182,6 +193,20 @@ def watch_escape(watch: EscapeWatch, steps, t_new, accept, windows: int, t_final
     )
     escaping = shrinks & (watch.shrinking >= windows) & (projected < t_final)
     return watch, escaping
+
+
+def out_of_pace(watch: EscapeWatch, steps, t_new, accept, attempts_left, windows: int, t_final):
+    """``(watch, hopeless)`` after :func:`watch_escape` updated ``watch`` for this attempt:
+    ``hopeless`` once ``windows`` counted windows in a row each covered time at a pace that
+    needs over :data:`PACE_MARGIN` times ``attempts_left`` accepted steps to reach ``t_final``
+    (a run that crawls without shrinking geometrically, which the escape test lets through)."""
+    at_mark = accept & (steps > 0) & ((steps & (steps - 1)) == 0)
+    counts = at_mark & (steps >= ESCAPE_FIRST_WINDOW)
+    # The window just closed holds steps / 2 accepted steps and covered watch.advance.
+    needed = (t_final - t_new) * (steps // 2) / watch.advance
+    slow_window = needed > PACE_MARGIN * attempts_left
+    slow = jnp.where(counts, jnp.where(slow_window, watch.slow + 1, 0), watch.slow)
+    return dataclasses.replace(watch, slow=slow), counts & (slow >= windows)
 
 
 @jax.tree_util.register_dataclass
@@ -320,7 +345,9 @@ def init_carry(cfg: Config, params: Params, loss=None) -> Carry:
         next_save=jnp.ones(batch, jnp.int32),
         attempts=jnp.zeros(batch, jnp.int32),
         rejected=jnp.zeros(batch, jnp.int32),
-        escape=EscapeWatch(zero, nan, jnp.zeros(batch, jnp.int32), nan) if _watching(cfg) else None,
+        escape=EscapeWatch(zero, nan, jnp.zeros(batch, jnp.int32), nan, jnp.zeros(batch, jnp.int32))
+        if _watching(cfg)
+        else None,
         forced=jnp.zeros(batch, jnp.int32) if forcing else None,
         forced_run=jnp.zeros(batch, jnp.int32) if forcing else None,
     )
@@ -603,6 +630,10 @@ def make_attempt(
                 t_final = save_time(last_save, dtype)
                 escape, escaping = watch_escape(escape, k + 1, t_new, accept, control.escape_windows, t_final)
                 stall = stall | (active & ~reached_end & escaping)
+                left = control.max_steps - attempts
+                escape, hopeless = out_of_pace(
+                    escape, k + 1, t_new, accept, left, control.escape_windows, t_final
+                )
                 # A dt_min stall approaches the time it reached.
                 escape = dataclasses.replace(
                     escape,
@@ -610,6 +641,8 @@ def make_attempt(
                 )
                 escape = jax.lax.stop_gradient(escape)
             out_of_steps = active & ~event & ~reached_end & ~stall & (attempts >= control.max_steps)
+            if escape is not None:
+                out_of_steps = out_of_steps | (active & ~event & ~reached_end & ~stall & hopeless)
 
         keep = lambda a, b: jnp.where(accept, a, b)  # noqa: E731
         t_now = jnp.where(accept, t_new, t)
@@ -785,7 +818,7 @@ def first_row(params: Params, carry: Carry, *, cfg: Config) -> dict:
     return saved_row(cfg, params, carry)
 
 
-def make_segment(cfg: Config, blocks: int, *, save: bool = True):
+def make_segment(cfg: Config, blocks: int, *, save: bool = True, attempt_cap: int | None = None):
     """``segment(params, carry) -> (carry, rows)``: the next ``blocks`` save times.
 
     RK4: a ``lax.scan`` of blocks, each skipped with ``lax.cond`` once every run (every
@@ -796,9 +829,13 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True):
     step passes is written into a row buffer from the pair's interpolant. The buffer holds
     :func:`spill` rows past the segment (where its last step ends); the saves ``first ..
     next_save - 1`` are the valid ones. Rows after a stop repeat the frozen state, as RK4's do.
+
+    ``attempt_cap`` (adaptive, ``save=False``): the segment also ends after that many
+    attempts, so that a member crawling in time cannot hold it open (the recheck's queue
+    refills and packs its slots at segment ends); no run's steps depend on where it ends.
     """
     if cfg.adaptive:
-        return _adaptive_segment(cfg, blocks, save=save)
+        return _adaptive_segment(cfg, blocks, save=save, attempt_cap=attempt_cap)
     block = make_block(cfg)
 
     def segment(params: Params, carry: Carry):
@@ -821,7 +858,7 @@ def spill(cfg: Config) -> int:
     return min(num_blocks(cfg), int(cfg.control.dt_max / (cfg.save_every * cfg.dt)) + 1)
 
 
-def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
+def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int | None = None):
     attempt = make_attempt(cfg, dense_output=save)
     tableau = SOLVERS[cfg.integrator]
     size = blocks + spill(cfg)
@@ -833,8 +870,15 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool):
         def pending(c):
             return jnp.any(~finished(cfg, c) & (c.clock.next_save < end))
 
-        if not save:
+        if not save and attempt_cap is None:
             return jax.lax.while_loop(pending, lambda c: attempt(params, c), carry), None
+        if not save:
+            counted = jax.lax.while_loop(
+                lambda loop: pending(loop[0]) & (loop[1] < attempt_cap),
+                lambda loop: (attempt(params, loop[0]), loop[1] + 1),
+                (carry, jnp.zeros((), jnp.int32)),
+            )
+            return counted[0], None
 
         def write(rows, index, row):
             return jax.tree.map(lambda buf, v: buf.at[index].set(v), rows, row)

@@ -454,8 +454,10 @@ class StepControl:
     ``escape_windows > 0`` also stops a run as stalled once that many doubling windows of
     accepted steps in a row each covered less time than the one before (a finite-time escape,
     recognised long before its steps reach ``dt_min``; see
-    :class:`~regionreach_jax.integrate.EscapeWatch`). 0: only ``dt_min`` and ``max_steps``
-    stop a run short.
+    :class:`~regionreach_jax.integrate.EscapeWatch`), and as ``max_steps`` once that many
+    windows in a row crawled at a pace needing over 10 times the attempts left to reach
+    ``t_final`` (:func:`~regionreach_jax.integrate.out_of_pace`). 0: only ``dt_min`` and
+    ``max_steps`` stop a run short.
 
     ``force_dt_min``: a step tried at ``dt_min`` is accepted whatever its error (counted in
     :attr:`~regionreach_jax.integrate.Clock.forced`), and steps never go below ``dt_min``, so a

@@ -69,6 +69,28 @@ def test_an_escape_past_t_final_is_left_to_reach_t_final():
     assert int(stop) == -1
 
 
+@pytest.mark.parametrize("step, stops", [(1e-7, True), (1e-3, False), (2e-5, False)])
+def test_a_crawl_too_slow_for_the_budget_stops_as_max_steps(step, stops):
+    """Constant steps of ``step`` toward t_final = 10 with 500,000 attempts: 1e-7 would need
+    1e8 steps (200x the budget) and stops after its second counted window; 2e-5 needs
+    500,000, inside the margin; 1e-3 needs 10,000."""
+    budget, t_final, windows = 500_000, 10.0, 2
+
+    def body(carry, n):
+        watch, t, stop = carry
+        t_new = t + step
+        watch, _ = integrate.watch_escape(watch, n + 1, t_new, jnp.array(True), windows, t_final)
+        watch, hopeless = integrate.out_of_pace(
+            watch, n + 1, t_new, jnp.array(True), budget - (n + 1), windows, t_final
+        )
+        return (watch, t_new, jnp.where(hopeless & (stop < 0), n + 1, stop)), None
+
+    nan = jnp.array(jnp.nan)
+    watch = integrate.EscapeWatch(jnp.array(0.0), nan, jnp.array(0), nan, jnp.array(0))
+    (_, _, stop), _ = jax.lax.scan(body, (watch, jnp.array(0.0), jnp.array(-1)), jnp.arange(4096))
+    assert int(stop) == (1024 if stops else -1)
+
+
 def test_more_windows_wait_longer():
     two, _, _ = _watch(2.0, 1.0, 100.0, kind="escape", windows=2)
     three, _, _ = _watch(2.0, 1.0, 100.0, kind="escape", windows=3)
