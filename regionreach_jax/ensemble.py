@@ -196,7 +196,7 @@ def run_members(
         status = np.asarray(carry.monitors.status)[:batch]
         if np.isin(status, (integrate.DIVERGED, integrate.BARRIER_CROSSED)).any():
             summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
-        else:  # no stop to explain: spare the hint's compile (3 s)
+        else:  # no stop to explain: spare the hint's compile (1.6-2.5 s)
             summary["stiffness_hint"] = np.full(size, np.nan)
     return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
 

@@ -291,7 +291,7 @@ KAPPA = "modifications.estimator_kappa"
 
 
 def test_a_recheck_with_no_rk4_stop_skips_the_stiffness_hint(monkeypatch):
-    """With nothing to explain, the hint (a 2-3 s compile) is not computed at all."""
+    """With nothing to explain, the hint (a 1.6-2.5 s compile) is not computed at all."""
     from regionreach_jax import integrate
 
     def fail(*args, **kwargs):
