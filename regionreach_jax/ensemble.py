@@ -256,8 +256,7 @@ def _arranged(fresh: integrate.Carry, carry: integrate.Carry, source) -> integra
 
 def _finished(cfg: Config, carry: integrate.Carry) -> np.ndarray:
     """:func:`integrate.finished` on the host (the eager version compiled three tiny programs)."""
-    status, next_save = np.asarray(carry.monitors.status), np.asarray(carry.clock.next_save)
-    return (status != integrate.RUNNING) | (next_save > integrate.num_blocks(cfg))
+    return integrate.finished_from(cfg, np.asarray(carry.monitors.status), np.asarray(carry.clock.next_save))
 
 
 def _packed_slots(count: int, devices: int, per_device: int) -> np.ndarray:
@@ -289,6 +288,7 @@ def run_queue(
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     active = batch if active is None else active
+    params = jax.tree.map(np.asarray, params)  # gathered on the host at every refill
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
     devices = mesh.devices.size
     waiting = list(range(active))

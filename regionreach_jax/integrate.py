@@ -172,16 +172,22 @@ before ``t_final`` stops as ``max_steps`` at once instead of crawling through it
 10, took 94 % of its 1024-member recheck); a margin, as the pace may still pick up."""
 
 
+def _window_closed(steps, accept):
+    """``(at_mark, counts)``: this accepted step ends a doubling window (``steps`` a power of
+    two), and the window is past the start's transients (:data:`ESCAPE_FIRST_WINDOW`)."""
+    at_mark = accept & (steps > 0) & ((steps & (steps - 1)) == 0)
+    return at_mark, at_mark & (steps >= ESCAPE_FIRST_WINDOW)
+
+
 def watch_escape(watch: EscapeWatch, steps, t_new, accept, windows: int, t_final):
     """``(watch, escaping)`` after an attempt; ``steps``: accepted steps after it.
 
     ``escaping``: this accepted step closes the ``windows``-th shrinking window in a row and
     the projection falls before ``t_final``.
     """
-    at_mark = accept & (steps > 0) & ((steps & (steps - 1)) == 0)
+    at_mark, counts = _window_closed(steps, accept)
     covered = t_new - watch.mark
     ratio = covered / watch.advance  # NaN for the first window
-    counts = at_mark & (steps >= ESCAPE_FIRST_WINDOW)
     shrinks = counts & (ratio < ESCAPE_RATIO)
     projected = t_new + covered * ratio / (1.0 - ratio)
     watch = dataclasses.replace(
@@ -200,8 +206,7 @@ def out_of_pace(watch: EscapeWatch, steps, t_new, accept, attempts_left, windows
     ``hopeless`` once ``windows`` counted windows in a row each covered time at a pace that
     needs over :data:`PACE_MARGIN` times ``attempts_left`` accepted steps to reach ``t_final``
     (a run that crawls without shrinking geometrically, which the escape test lets through)."""
-    at_mark = accept & (steps > 0) & ((steps & (steps - 1)) == 0)
-    counts = at_mark & (steps >= ESCAPE_FIRST_WINDOW)
+    _, counts = _window_closed(steps, accept)
     # The window just closed holds steps / 2 accepted steps and covered watch.advance.
     needed = (t_final - t_new) * (steps // 2) / watch.advance
     slow_window = needed > PACE_MARGIN * attempts_left
@@ -362,7 +367,12 @@ def _watching(cfg: Config) -> bool:
 
 def finished(cfg: Config, carry: Carry) -> jax.Array:
     """``[*B]``: the run has stopped (an event, a stall, the step budget) or reached ``t_final``."""
-    return (carry.monitors.status != RUNNING) | (carry.clock.next_save > num_blocks(cfg))
+    return finished_from(cfg, carry.monitors.status, carry.clock.next_save)
+
+
+def finished_from(cfg: Config, status, next_save):
+    """:func:`finished` from the two fields it reads (NumPy arrays too: the host's loops)."""
+    return (status != RUNNING) | (next_save > num_blocks(cfg))
 
 
 def _largest_entry(state: State) -> jax.Array:
