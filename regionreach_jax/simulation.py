@@ -27,7 +27,10 @@ RK4_STOPS = ("diverged", "barrier_crossed")
 """Fixed-step verdicts a recheck reruns adaptively (a stop that the step size may have caused)."""
 RK4_STABILITY_LIMIT = 2.8  # RK4's stability region along the negative real axis: dt |λ| ≈ 2.785
 VELOCITY_TOLERANCE = 0.1  # |v_i - ẋ_0| at the end counted as "matched" (Fig. 1 claim 4)
-_TARGET_SEGMENTS = 50
+_TARGET_SEGMENTS = 50  # progress-bar updates of a long run
+# A segment is one call of the compiled loop, and each call costs 1-3 ms over its steps (and
+# an ensemble's worker threads wake again): a short run takes few, long segments.
+_MIN_SEGMENT_STEPS = 5_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,14 +215,13 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
     cfg = scenario.config(capacity)
     params = scenario.params(dtype)
-    total_blocks = integrate.num_blocks(cfg)
-    segments = min(_TARGET_SEGMENTS, total_blocks)
-    blocks = -(-total_blocks // segments)
+    blocks = segment_blocks(cfg)
     carry = integrate.start(params, cfg=cfg)
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.first_row(params, carry, cfg=cfg))]
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
-    while not bool(integrate.finished(cfg, carry)):
+    finished = False
+    while not finished:
         start = carry
         carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks)
         while carry.neighbors is not None and bool(carry.neighbors.overflow):
@@ -227,11 +229,13 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
             cfg = scenario.config(capacity=cfg.capacity.grown())
             start = integrate.rebuild_neighbors(params, start, cfg=cfg)
             carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks)
-        status = int(carry.monitors.status)
+        status, next_save = int(carry.monitors.status), int(carry.clock.next_save)
+        seg_rows = jax.tree.map(np.asarray, seg_rows)
         if status == integrate.RUNNING:  # an adaptive segment's rows may run past it: keep the saves
-            valid = int(carry.clock.next_save) - int(start.clock.next_save)
+            valid = next_save - int(start.clock.next_save)
             seg_rows = jax.tree.map(lambda r, valid=valid: r[:valid], seg_rows)
-        rows.append(jax.tree.map(np.asarray, seg_rows))
+        rows.append(seg_rows)
+        finished = bool(integrate.finished_from(cfg, status, next_save))
         now = float(carry.clock.t)
         if bar is not None:
             bar.update(now - done_time)
@@ -247,6 +251,14 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
     result_metrics = metrics.to_python(summary, dt=metrics.fixed_dt(cfg))
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory), params, carry
+
+
+def segment_blocks(cfg: integrate.Config) -> int:
+    """Save times per segment: at most :data:`_TARGET_SEGMENTS` segments, each of at least
+    :data:`_MIN_SEGMENT_STEPS` steps of ``dt`` (an adaptive run's steps are not known ahead)."""
+    total_blocks = integrate.num_blocks(cfg)
+    least = -(-_MIN_SEGMENT_STEPS // cfg.save_every)
+    return min(total_blocks, max(-(-total_blocks // _TARGET_SEGMENTS), least))
 
 
 def _progress_bar(enabled: bool, total: float, name: str):

@@ -94,12 +94,30 @@ def test_scan_rollout_equals_python_loop_of_steps(paper_short):
     assert int(carry.monitors.steps_done) == cfg.num_steps
 
 
-def test_segmented_simulate_equals_single_scan(paper_short):
-    result = rr.simulate(paper_short)
-    cfg, params = paper_short.config(), paper_short.params()
+@pytest.mark.parametrize("integrator", ["rk4", "tsit5"])
+def test_segmented_simulate_equals_single_scan(paper_short, integrator, monkeypatch):
+    """simulate's segments (short runs take one; here forced to many) change no saved row: an
+    adaptive step passing a segment's end spills its saves into the next segment's rows."""
+    from regionreach_jax import simulation
+
+    monkeypatch.setattr(simulation, "_MIN_SEGMENT_STEPS", 1)
+    adaptive = {"options.integrator": "tsit5", "options.rtol": 1e-7} if integrator == "tsit5" else {}
+    scenario = paper_short.replace(**adaptive)
+    cfg, params = scenario.config(), scenario.params()
+    assert simulation.segment_blocks(cfg) == 2  # 100 saves in 50 segments
+    result = rr.simulate(scenario)
     _, rows = jax.jit(lambda p: integrate.rollout(cfg, p))(params)
     for name in ("t",) + controller.STATE_FIELDS:
         np.testing.assert_allclose(result.trajectory[name], rows[name], rtol=1e-13, atol=1e-14)
+
+
+def test_a_short_simulate_is_one_segment(paper_short):
+    from regionreach_jax import simulation
+
+    cfg = paper_short.config()
+    assert simulation.segment_blocks(cfg) == integrate.num_blocks(cfg) == 100
+    long = paper_short.replace(t_final=300.0, save_every=10).config()  # 300,000 steps
+    assert simulation.segment_blocks(long) == 600  # 50 segments of 6,000 steps
 
 
 def test_reference_acceleration_is_time_derivative_of_reference_velocity(paper):
