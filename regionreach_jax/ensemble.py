@@ -9,6 +9,7 @@ batch is split over the local devices (``shard_map``) and stepped in member bloc
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
 
@@ -154,9 +155,9 @@ def run_members(
     *,
     segments: int = 10,
     block_size: int | None = None,
-    stiffness: bool = False,
     active: int | None = None,
-) -> dict:
+    keep_last: bool = False,
+):
     """Run a member-minor ensemble to the end (or until every member stopped).
 
     The physics is written for trailing ensemble axes, so this is the single-run code with
@@ -175,10 +176,9 @@ def run_members(
     nothing.
 
     Returns:
-      metrics with a trailing member axis (one entry per member given); with ``stiffness``
-      also ``stiffness_hint``, ``dt`` times the Jacobian's estimated spectral radius at each
-      member's last good state (:func:`integrate.stiffness_hint`; NaN for every member when
-      none diverged or crossed the barrier).
+      metrics with a trailing member axis (one entry per member given); with ``keep_last``
+      ``(metrics, last)``, ``last`` a :class:`LastStates` (the final carry, still on the
+      devices) for a later :meth:`LastStates.stiffness_hints`.
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     mesh, size, block = _member_layout(batch, block_size)
@@ -192,13 +192,24 @@ def run_members(
         if _finished(cfg, carry).all():
             break
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
-    if stiffness:
-        status = np.asarray(carry.monitors.status)[:batch]
-        if np.isin(status, (integrate.DIVERGED, integrate.BARRIER_CROSSED)).any():
-            summary["stiffness_hint"] = integrate.stiffness_hint_jit(cfg, params, carry)
-        else:  # no stop to explain: spare the hint's compile (1.6-2.5 s)
-            summary["stiffness_hint"] = np.full(size, np.nan)
-    return jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
+    summary = jax.tree.map(lambda leaf: np.asarray(leaf)[..., :batch], summary)
+    return (summary, LastStates(cfg, params, carry, batch)) if keep_last else summary
+
+
+@dataclasses.dataclass(frozen=True)
+class LastStates:
+    """An ensemble's final carry as :func:`run_members` left it (on its devices, padded)."""
+
+    cfg: Config
+    params: Params
+    carry: integrate.Carry
+    members: int
+
+    def stiffness_hints(self) -> np.ndarray:
+        """``[members]`` :func:`integrate.stiffness_hint` at each member's last good state
+        (one compile, 1.6-3 s on 2 cores: callers ask only when a hint explains something)."""
+        hints = integrate.stiffness_hint_jit(self.cfg, self.params, self.carry)
+        return np.asarray(hints)[: self.members]
 
 
 def _member_layout(batch: int, block_size: int | None = None, queue: bool = False):
@@ -370,6 +381,7 @@ __all__ = [
     "MEMBER_BLOCKS",
     "CHUNK_CAPS",
     "member_block",
+    "LastStates",
     "QUEUE_BLOCK",
     "queue_block",
     "run_members",

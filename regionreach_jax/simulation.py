@@ -157,10 +157,10 @@ def simulate(
         the adaptive pair (:data:`RECHECK_DEFAULTS`). If the rerun completes, the stop was the
         step size's: the result is the rerun's. If it stops too, the result stays the
         fixed-step run's. Either way ``metrics`` gains ``rk4_status``, ``rk4_event_time``,
-        ``stiffness_hint`` (``dt`` times the Jacobian's spectral radius at RK4's last good
-        state; past about 2.8 RK4 is unstable), ``rechecked``, ``recheck_status``,
-        ``recheck_event_time`` and ``verdict`` (a sentence with both verdicts). The CLI's
-        ``simulate`` rechecks by default (``--no-recheck``).
+        ``stiffness_hint`` (where the rerun completes: ``dt`` times the Jacobian's spectral
+        radius at RK4's last good state; past about 2.8 RK4 is unstable; else ``None``),
+        ``rechecked``, ``recheck_status``, ``recheck_event_time`` and ``verdict`` (a sentence
+        with both verdicts). The CLI's ``simulate`` rechecks by default (``--no-recheck``).
 
     Returns:
       A :class:`Result`. Events (barrier crossed, divergence) do not raise: they are in
@@ -172,22 +172,23 @@ def simulate(
     )
     if options is None or result.metrics["status"] not in RK4_STOPS:
         return result
-    hint = float(integrate.stiffness_hint_jit(result.config, params, carry))
     rerun_scenario = scenario.replace(**{f"options.{k}": v for k, v in options.items()})
     rerun = _integrate(rerun_scenario, dtype, progress, capacity)[0]
     first, second = result.metrics, rerun.metrics
     said = f"RK4 {_verdict(first)}; {options['integrator']} "
-    if second["completed"]:
+    hint = None
+    if second["completed"]:  # the hint explains RK4's false stop (a 1.6-3 s compile)
+        hint = float(integrate.stiffness_hint_jit(result.config, params, carry))
         said += "completes: the stop is the step size's, not the controller's"
+        if hint > RK4_STABILITY_LIMIT:
+            said += (
+                f" (at RK4's last good state dt·ρ(J) = {hint:.3g}, past RK4's stability limit of "
+                f"about {RK4_STABILITY_LIMIT}: a smaller dt or --integrator tsit5 runs it)"
+            )
+        else:
+            said += f" (dt·ρ(J) = {hint:.3g} at RK4's last good state)"
     else:
         said += f"also stops ({_verdict(second)}): the stop is the controller's, not the step size's"
-    if second["completed"] and hint > RK4_STABILITY_LIMIT:
-        said += (
-            f" (at RK4's last good state dt·ρ(J) = {hint:.3g}, past RK4's stability limit of about "
-            f"{RK4_STABILITY_LIMIT}: a smaller dt or --integrator tsit5 runs it)"
-        )
-    else:
-        said += f" (dt·ρ(J) = {hint:.3g} at RK4's last good state)"
     added = {
         "rk4_status": first["status"],
         "rk4_event_time": first["event_time"],

@@ -553,28 +553,38 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     cfg = spec.base.config()
     padded = indices + [indices[0]] * (chunk - len(indices))
     params = member_params(spec, padded, dtype)
-    batched = run_members(cfg, params, stiffness=spec.recheck is not None)
+    if spec.recheck is None:
+        batched = run_members(cfg, params)
+    else:
+        batched, last = run_members(cfg, params, keep_last=True)
     rows = [_member_row(spec, i, m) for i, m in zip(indices, metric_rows(batched, metrics.fixed_dt(cfg)))]
     if spec.recheck is None:
         return rows
-    for row, hint in zip(rows, batched["stiffness_hint"]):
+    for row in rows:
         row.update(
             rk4_status=row[STATUS_COLUMN],
             rk4_event_time=row["event_time"],
-            stiffness_hint=float(hint) if row[STATUS_COLUMN] in RK4_STOPS else None,
+            stiffness_hint=None,
             rechecked=False,
         )
     stops = [k for k, row in enumerate(rows) if row[STATUS_COLUMN] in RK4_STOPS]
-    if stops:
-        recheck_cfg = spec.recheck_scenario().config()
-        slots = _recheck_batch(chunk)
-        # Padded to whole slot sets: few distinct shapes, few compiles of the member gather.
-        members = [indices[k] for k in stops]
-        members += [members[-1]] * (-len(members) % slots)
-        rerun = run_queue(recheck_cfg, member_params(spec, members, dtype), slots=slots, active=len(stops))
-        for k, m in zip(stops, metric_rows(rerun, None)):
-            rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
-            rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
+    if not stops:
+        return rows
+    recheck_cfg = spec.recheck_scenario().config()
+    slots = _recheck_batch(chunk)
+    # Padded to whole slot sets: few distinct shapes, few compiles of the member gather.
+    members = [indices[k] for k in stops]
+    members += [members[-1]] * (-len(members) % slots)
+    rerun = run_queue(recheck_cfg, member_params(spec, members, dtype), slots=slots, active=len(stops))
+    rerun_rows = metric_rows(rerun, None)
+    # The hint explains a stop the recheck overturned; where the rerun stops too, the stop is
+    # the controller's and the hint (a state already running away) would only mislead.
+    hints = last.stiffness_hints() if any(m["completed"] for m in rerun_rows) else None
+    for k, m in zip(stops, rerun_rows):
+        rk4 = {key: rows[k][key] for key in RECHECK_COLUMNS}
+        if m["completed"]:
+            rk4["stiffness_hint"] = float(hints[k])
+        rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
     return rows
 
 

@@ -161,6 +161,7 @@ def test_the_paper_escape_stays_an_escape_under_the_recheck(paper):
     # Forced through dt_min step after step, the escape stalls (measured: 1.1651 s).
     assert m["recheck_status"] in ("diverged", "stalled") and 1.1 <= m["recheck_event_time"] <= 1.25
     assert "tsit5 also stops (" in m["verdict"] and "the stop is the controller's" in m["verdict"]
+    assert m["stiffness_hint"] is None and "dt·ρ(J)" not in m["verdict"]  # nothing to explain
 
 
 def test_forced_steps_pass_a_jump_of_the_torque():

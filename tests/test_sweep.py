@@ -350,6 +350,7 @@ def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys)
     (row,) = sw.sweep(literal)
     assert row["rk4_status"] == "diverged" and row["status"] in ("stalled", "diverged")
     assert 1.1 <= row["event_time"] <= 1.25
+    assert row["stiffness_hint"] is None  # only a stop the recheck overturns has one to explain
 
 
 def test_a_float32_sweep_follows_the_float64_one(mixed_rows):
