@@ -29,7 +29,8 @@ demo: $(STAMP)
 # fast 12.1 min (306 tests), slow 7.5 min, 21.1 min for the whole command with its venv;
 # on 2026-12-20 (a faster day): fast 10.1 min (328 tests), slow 7.8 min, 18.1 min in all;
 # later that day fast 8.7 min (334 tests), slow 6.7 min (20), 16.4 min in all; then
-# fast 9.4 min (339), slow 6.1 min (20), 15.7 min in all.
+# fast 9.4 min (339), slow 6.1 min (20), 15.7 min in all; late that day (the VM slower)
+# fast 10.2 min (341), slow 6.6 min (20), 17.0 min in all.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
