@@ -28,8 +28,8 @@ RK4_STOPS = ("diverged", "barrier_crossed")
 RK4_STABILITY_LIMIT = 2.8  # RK4's stability region along the negative real axis: dt |λ| ≈ 2.785
 VELOCITY_TOLERANCE = 0.1  # |v_i - ẋ_0| at the end counted as "matched" (Fig. 1 claim 4)
 _TARGET_SEGMENTS = 50  # progress-bar updates of a long run
-# A segment is one call of the compiled loop, and each call costs 1-3 ms over its steps (and
-# an ensemble's worker threads wake again): a short run takes few, long segments.
+# A segment is one call of the compiled loop, and each call costs 1-3 ms over its steps (the
+# step's worker threads wake again at each call): a short run takes few, long segments.
 _MIN_SEGMENT_STEPS = 5_000
 
 
@@ -254,7 +254,7 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory), params, carry
 
 
-def segment_blocks(cfg: integrate.Config) -> int:
+def segment_blocks(cfg: Config) -> int:
     """Save times per segment: at most :data:`_TARGET_SEGMENTS` segments, each of at least
     :data:`_MIN_SEGMENT_STEPS` steps of ``dt`` (an adaptive run's steps are not known ahead)."""
     total_blocks = integrate.num_blocks(cfg)
