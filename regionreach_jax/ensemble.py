@@ -278,6 +278,19 @@ def _packed_slots(count: int, devices: int, per_device: int) -> np.ndarray:
     return (rank % devices) * per_device + rank // devices
 
 
+def _placed(member_of, running, starting, devices: int):
+    """``(source, member_of)`` after a refill: the slots ``running`` keep their members and
+    the ``starting`` members join them, all packed (:func:`_packed_slots`, running first, in
+    slot order); ``source[i]``: the old slot of slot ``i``'s member, ``-1`` for a new start."""
+    size = len(member_of)
+    where = _packed_slots(len(running) + len(starting), devices, size // devices)
+    source, placed = np.full(size, -1), np.full(size, -1)
+    source[where[: len(running)]] = running
+    placed[where[: len(running)]] = member_of[running]
+    placed[where[len(running) :]] = starting
+    return source, placed
+
+
 def run_queue(
     cfg: Config,
     params: Params,
@@ -303,10 +316,8 @@ def run_queue(
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
     devices = mesh.devices.size
     waiting = list(range(active))
-    member_of = np.full(size, -1)
-    first = waiting[:size]
-    member_of[_packed_slots(len(first), devices, size // devices)] = first
-    del waiting[: len(first)]
+    _, member_of = _placed(np.full(size, -1), [], waiting[:size], devices)
+    del waiting[:size]
     slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
     carry = _started(cfg, slot_params, member_of < 0, mesh)
     total = integrate.num_blocks(cfg)
@@ -323,17 +334,10 @@ def run_queue(
             results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
         if len(results) == active:
             break
-        # Running members first (in slot order), then the next waiting ones, packed.
         running = np.flatnonzero((member_of >= 0) & ~done)
         starting = waiting[: size - len(running)]
         del waiting[: len(starting)]
-        where = _packed_slots(len(running) + len(starting), devices, size // devices)
-        source = np.full(size, -1)
-        source[where[: len(running)]] = running
-        new_member_of = np.full(size, -1)
-        new_member_of[where[: len(running)]] = member_of[running]
-        new_member_of[where[len(running) :]] = starting
-        member_of = new_member_of
+        source, member_of = _placed(member_of, running, starting, devices)
         slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
         fresh = _started(cfg, slot_params, member_of < 0, mesh)
         carry = _arranged(fresh, carry, source)

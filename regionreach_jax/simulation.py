@@ -242,8 +242,6 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
             bar.update(now - done_time)
             bar.set_postfix_str(integrate.STATUS_NAMES[status] if status else "running")
         done_time = now
-        if status != integrate.RUNNING:
-            break
     if bar is not None:
         bar.close()
     trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
