@@ -99,7 +99,7 @@ def run_single(repeats: int) -> tuple[list[dict], str]:
 
 def run_sweep(members: int, only_modes=None) -> list[dict]:
     data, text, folder = sweep.read_toml(ROOT / "sweeps" / "stabilized_random.toml")
-    data = {k: v for k, v in data.items() if k != "recheck"}
+    data = {**data, "recheck": False}  # each mode sets its own integrator; "recheck" adds it
     spec = sweep.parse_sweep(data, source=text, base_dir=folder)
     count = min(members, spec.num_members)
     spec = dataclasses.replace(spec, axes={k: v[:count] for k, v in spec.axes.items()}, num_members=count)

@@ -46,12 +46,12 @@ except ImportError:
     from regionreach_jax import sweep
 case, members, recheck = sys.argv[1], int(sys.argv[2]), sys.argv[3] == "1"
 if case == "literal":
-    data = {"base": "paper", "mode": "grid", "seed": 0, "overrides": {"t_final": 5.0},
+    data = {"base": "paper", "mode": "grid", "seed": 0, "overrides": {"t_final": 5.0}, "recheck": False,
             "axes": {"gains.eta": {"logspace": [-1, 2, 8]}, "gains.gamma": {"linspace": [1, 50, 8]}}}
     spec = sweep.parse_sweep(data)
 else:
     data, text, folder = sweep.read_toml(sys.argv[4])
-    data = {k: v for k, v in data.items() if k != "recheck"}
+    data = {**data, "recheck": False}  # the plain sweep; with_recheck below turns it on
     spec = sweep.parse_sweep(data, source=text, base_dir=folder)
     count = min(members, spec.num_members)
     spec = dataclasses.replace(spec, axes={k: v[:count] for k, v in spec.axes.items()}, num_members=count)

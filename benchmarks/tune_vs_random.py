@@ -76,7 +76,8 @@ def _random_rows(spec, budget_s: float, chunk: int, seed0: int) -> tuple[list[di
         axes[column] = {"loguniform" if parameter.transform == "log" else "uniform": [lo, hi]}
     rows, start, seed = [], time.perf_counter(), seed0
     while time.perf_counter() - start < budget_s:
-        data = dict(spec.sweep_base, mode="random", samples=chunk, seed=seed, axes=axes)
+        # Judged by RK4, as the tuner's own rollouts are: no recheck.
+        data = dict(spec.sweep_base, mode="random", samples=chunk, seed=seed, axes=axes, recheck=False)
         rows += sweep_lib.sweep(sweep_lib.parse_sweep(data), chunk_size=chunk)
         seed += 1
     return rows, len(rows)

@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .ensemble import default_chunk_size, member_block, queue_block
+from .simulation import RECHECK_DEFAULTS
 
 if TYPE_CHECKING:  # annotations only: the sweep file sits above its storage
     from .sweeps import SweepSpec
@@ -103,7 +104,10 @@ def sweep_digest(spec: SweepSpec) -> str:
     if spec.digest is not None:
         return spec.digest
     h = hashlib.sha256()
-    head = {"source": spec.source, "recheck": spec.recheck, "ic": spec.ic, "members": spec.num_members}
+    # A recheck by default is hashed as such, so that a float32 run (which leaves it out,
+    # SweepSpec.for_dtype) meets its folder's float64 plan at the dtype check, named.
+    recheck = ["default", RECHECK_DEFAULTS] if spec.recheck_by_default else spec.recheck
+    head = {"source": spec.source, "recheck": recheck, "ic": spec.ic, "members": spec.num_members}
     h.update((spec.base.to_toml() + json.dumps(head, sort_keys=True)).encode())
     for key, values in spec.axes.items():
         h.update(key.encode())
@@ -135,7 +139,7 @@ def check_state(previous: dict, wanted: dict, out: pathlib.Path) -> None:
     if "layout" not in previous:
         differences = ["an older version of regionreach_jax (another chunk format)"]
     elif previous.get("sweep") != wanted["sweep"]:
-        differences = ["a different sweep file or base scenario"]
+        differences = ["a different sweep file, base scenario or recheck setting"]
     else:
         differences = [
             f"{name} {previous.get(key)} (here: {wanted[key]})"
@@ -253,6 +257,7 @@ def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None,
     (default: this one's, :func:`host_devices`).
     """
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name
+    spec = spec.for_dtype(dtype_name)
     devices = devices or host_devices()
     chunk = chunk_size_for(spec, chunk_size, devices["local_devices"], devices["backend"])
     layout = device_layout(chunk, **devices, recheck=spec.recheck is not None)
@@ -272,8 +277,8 @@ def collect(spec: SweepSpec | None, out_dir) -> list[dict]:
     error naming the missing chunks. ``spec`` (optional) must be the folder's sweep."""
     out = pathlib.Path(out_dir)
     state = read_state(out)
-    if spec is not None and state["sweep"] != sweep_digest(spec):
-        raise ValueError(f"{out}: holds chunks of a different sweep file or base scenario")
+    if spec is not None and state["sweep"] != sweep_digest(spec.for_dtype(state["dtype"])):
+        raise ValueError(f"{out}: holds chunks of a different sweep file, base scenario or recheck setting")
     missing = [c for c in range(state["num_chunks"]) if not chunk_path(out, c).exists()]
     if missing:
         raise ValueError(

@@ -145,8 +145,8 @@ def cmd_sweep(args) -> int:
     from . import sweeps as sweep_lib
 
     spec = sweep_lib.load_sweep(args.file)
-    if args.recheck and spec.recheck is None:
-        spec = sweep_lib.with_recheck(spec)
+    if args.recheck is not None:  # asked for on the command line: on (the file's options) or off
+        spec = sweep_lib.with_recheck(spec, (spec.recheck or True) if args.recheck else False)
     options = {"chunk_size": args.chunk_size, "dtype": dtype, "progress": not args.quiet}
     try:
         if args.dask:
@@ -329,11 +329,20 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument(
         "--retries", type=int, default=1, help="--dask: reruns of a chunk that raised (default 1)"
     )
-    sw.add_argument(
+    recheck = sw.add_mutually_exclusive_group()
+    recheck.add_argument(
         "--recheck",
         action="store_true",
+        default=None,
         help="rerun every member that stops under RK4 with the adaptive integrator (tsit5, rtol 1e-8); "
-        "its verdict becomes `status`, RK4's is kept as `rk4_status`",
+        "its verdict becomes `status`, RK4's is kept as `rk4_status` (the default unless the file "
+        "sets recheck, the base is adaptive or uses a neighbour list, or --f32)",
+    )
+    recheck.add_argument(
+        "--no-recheck",
+        dest="recheck",
+        action="store_false",
+        help="keep RK4's verdicts without rerunning the stopped members",
     )
     _add_run_options(sw)
     sw.set_defaults(func=cmd_sweep)

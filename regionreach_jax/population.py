@@ -772,7 +772,8 @@ def screen(
     for column, parameter, _ in entries(spec):
         lo, hi = parameter.draw_range()
         axes[column] = {"loguniform" if parameter.transform == "log" else "uniform": [lo, hi]}
-    data = dict(spec.sweep_base, mode="random", samples=members, seed=seed, axes=axes)
+    # Judged by RK4, as the tuner's rollouts are: a start RK4 cannot run is no start.
+    data = dict(spec.sweep_base, mode="random", samples=members, seed=seed, axes=axes, recheck=False)
     base_dir = pathlib.Path(spec.base_dir) if spec.base_dir else None
     sweep_spec = sweep_lib.parse_sweep(data, source=json.dumps(data), base_dir=base_dir)
     out = pathlib.Path(out_dir)

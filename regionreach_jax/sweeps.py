@@ -86,6 +86,8 @@ class SweepSpec:
       recheck: ``None``, or the adaptive integrator's options (``integrator``, ``rtol``,
         ``atol``, ``dt_min``, ``dt_max``, ``max_steps``) with which every member that stops
         under RK4 is rerun; its verdict then is the member's ``status``.
+      recheck_by_default: the file did not ask for the recheck (no ``recheck`` key): it is
+        on wherever it can run, and a float32 sweep leaves it out (:meth:`for_dtype`).
       first_member, digest: set by :meth:`subset` only (the axes then start at member
         ``first_member``; ``digest`` is the whole sweep's, see :func:`sweep_digest`).
     """
@@ -96,8 +98,16 @@ class SweepSpec:
     source: str
     ic: dict
     recheck: dict | None = None
+    recheck_by_default: bool = False
     first_member: int = 0
     digest: str | None = None
+
+    def for_dtype(self, dtype) -> SweepSpec:
+        """The sweep as it runs in ``dtype``: float32 leaves out a recheck the file did not
+        ask for (its rtol of 1e-8 is below float32's round-off), as ``simulate --f32`` does."""
+        if self.recheck_by_default and jnp.dtype(dtype) != jnp.float64:
+            return dataclasses.replace(self, recheck=None)
+        return self
 
     def recheck_scenario(self) -> Scenario:
         """The base with the recheck's adaptive integrator (``recheck`` must be set)."""
@@ -237,9 +247,16 @@ def parse_sweep(data: dict, *, source: str = "", base_dir: pathlib.Path | None =
         if IC_AXIS in axes:
             axes[IC_AXIS] = [int(i) for i in rng.integers(0, ic["perturbations"], samples)]
     num = len(next(iter(axes.values())))
-    recheck = _parse_recheck(data.get("recheck", False), base)
+    by_default = "recheck" not in data
+    recheck = default_recheck(base) if by_default else _parse_recheck(data["recheck"], base)
     spec = SweepSpec(
-        base=base, axes=axes, num_members=num, source=source, ic=dict(ic, seed=seed), recheck=recheck
+        base=base,
+        axes=axes,
+        num_members=num,
+        source=source,
+        ic=dict(ic, seed=seed),
+        recheck=recheck,
+        recheck_by_default=by_default and recheck is not None,
     )
     for key in axes:  # validate each axis' values once through the scenario checks
         if key == IC_AXIS:
@@ -260,10 +277,21 @@ RECHECK_DEFAULTS = simulation.RECHECK_DEFAULTS
 _parse_recheck = simulation.recheck_options
 
 
+def default_recheck(base: Scenario) -> dict | None:
+    """A sweep file without a ``recheck`` key rechecks its RK4 stops (the default options),
+    unless its base already runs an adaptive pair or sums over a neighbour list (the adaptive
+    pairs run over all pairs), as ``regionreach simulate`` does."""
+    cfg = base.config()
+    if cfg.adaptive or cfg.uses_neighbor_list:
+        return None
+    return _parse_recheck(True, base)
+
+
 def with_recheck(spec: SweepSpec, options: dict | bool = True) -> SweepSpec:
-    """``spec`` with the recheck on (``options``: a table as in a sweep file's ``[recheck]``)."""
+    """``spec`` with the recheck set as asked (``options``: ``True``, ``False`` or a table as
+    in a sweep file's ``[recheck]``)."""
     recheck = _parse_recheck(options, spec.base)
-    return dataclasses.replace(spec, recheck=recheck)
+    return dataclasses.replace(spec, recheck=recheck, recheck_by_default=False)
 
 
 def _flatten(table: dict, prefix: str = "") -> dict:
@@ -422,6 +450,7 @@ def run_chunk(spec: SweepSpec, out_dir, chunk_id: int) -> dict:
     dtype = jnp.dtype(state["dtype"])
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError(f"{out} is a float64 sweep: enable jax_enable_x64 before running its chunks")
+    spec = spec.for_dtype(dtype)
     chunk = state["chunk_size"]
     layout = device_layout(chunk, **host_devices(), recheck=spec.recheck is not None)
     check_state(state, folder_state(spec, chunk, dtype.name, layout), out)
@@ -498,6 +527,7 @@ def sweep(
       every other chunk is on disk.
     """
     dtype = jnp.dtype(dtype or jnp.result_type(float))
+    spec = spec.for_dtype(dtype)
     if out_dir is None:
         if process is not None or executor is not None:
             raise ValueError("process, executor: a sweep shared by processes needs an out_dir to meet in")
@@ -648,6 +678,7 @@ __all__ = [
     "read_state",
     "slurm_process",
     "with_recheck",
+    "default_recheck",
     "member_scenario",
     "recheck_summary",
     "summary_lines",

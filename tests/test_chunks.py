@@ -36,6 +36,7 @@ def test_plan_run_chunk_collect(etas, reference, tmp_path):
         "backend": "cpu",
         "local_devices": 1,
         "member_block": 2,
+        "queue_block": 2,  # the recheck's, on by default
     }
     assert [list(p.members(c)) for c in p.pending] == [[0, 1], [2, 3], [4]]
     with pytest.raises(ValueError, match=r"3 of 3 chunks missing \(chunk ids 0-2\)"):

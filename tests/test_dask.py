@@ -52,7 +52,7 @@ def test_two_workers_give_the_single_process_table(client, sweep_file, reference
     rows = sw.sweep(sw.load_sweep(sweep_file), tmp_path, chunk_size=1, executor=client.get_executor())
     assert (tmp_path / "results.csv").read_bytes() == reference and len(rows) == NUM_CHUNKS
     state = sw.read_state(tmp_path)
-    assert state["layout"] == {"backend": "cpu", "local_devices": 1, "member_block": 1}
+    assert state["layout"] == {"backend": "cpu", "local_devices": 1, "member_block": 1, "queue_block": 1}
     writers = {json.loads(sw.chunk_path(tmp_path, c).read_text())["writer"]["pid"] for c in range(NUM_CHUNKS)}
     workers = set(client.run(os.getpid).values())
     assert writers <= workers and os.getpid() not in writers

@@ -34,7 +34,7 @@ def test_float32_escapes_within_the_float64_spread_of_round_off_sized_perturbati
     """
     from regionreach_jax import sweeps as sw
 
-    base = {"base": "paper", "overrides": {"t_final": 2.5}}
+    base = {"base": "paper", "overrides": {"t_final": 2.5}, "recheck": False}  # RK4's own escapes
     m32 = rr.simulate(rr.preset("paper").replace(t_final=2.5), dtype=jnp.float32).metrics
     spec = sw.parse_sweep(
         {**base, "initial_conditions": {"perturbations": 32, "x_scale": 3e-7, "v_scale": 0.0}}

@@ -225,6 +225,24 @@ def test_bad_solver_options_name_the_key(paper, overrides, match):
         paper.replace(**overrides)
 
 
+def test_sweeps_recheck_by_default_where_the_recheck_can_run():
+    """No ``recheck`` key: RK4 stops are rechecked with the default options, except over an
+    adaptive or neighbour-list base (as ``simulate`` does) and in float32, where only a
+    recheck the file asked for stays."""
+    axes = {"gains.eta": {"values": [1.0, 2.0]}}
+    default = sw.parse_sweep({"base": "paper", "axes": axes})
+    assert default.recheck == sw.RECHECK_DEFAULTS and default.recheck_by_default
+    assert default.for_dtype(jnp.float64) is default
+    assert default.for_dtype(jnp.float32).recheck is None
+    asked = sw.parse_sweep({"base": "paper", "recheck": True, "axes": axes})
+    assert asked.recheck == default.recheck and not asked.recheck_by_default
+    assert asked.for_dtype(jnp.float32).recheck == asked.recheck
+    assert sw.parse_sweep({"base": "paper", "recheck": False, "axes": axes}).recheck is None
+    assert sw.with_recheck(default, False).recheck is None
+    for overrides in ({"options.integrator": "tsit5"}, {"options.interactions": "neighbor-list"}):
+        assert sw.parse_sweep({"base": "paper", "overrides": overrides, "axes": axes}).recheck is None
+
+
 def test_recheck_on_an_adaptive_base_is_refused():
     with pytest.raises(ValueError, match="recheck"):
         sw.parse_sweep(

@@ -97,8 +97,9 @@ def test_malformed_sweeps_get_clear_errors(extra, message):
         spec(**extra)
 
 
-MIXED = {
+MIXED = {  # RK4's verdicts, compared with single runs: no recheck
     "mode": "zip",
+    "recheck": False,
     "axes": {
         "gains.eta": {"values": [0.5, 1.0, 2.0, 5.0, 10.0, 20.0]},
         "options.divergence_threshold": {"values": [1e8, 1e8, 2.0005, 1e8, 1e8, 1e8]},
@@ -203,7 +204,7 @@ def test_two_host_devices_equal_one(mixed_rows, tmp_path):
         "import jax, json; jax.config.update('jax_enable_x64', True)\n"
         "from regionreach_jax import sweeps as sw\n"
         "assert len(jax.local_devices()) == 2\n"
-        f"spec = sw.parse_sweep({json.dumps({**BASE, **MIXED})})\n"
+        f"spec = sw.parse_sweep({ {**BASE, **MIXED}!r})\n"
         f"print(json.dumps(sw.sweep(spec, chunk_size={CHUNK})))\n"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
@@ -337,10 +338,16 @@ def test_recheck_turns_rk4_artifacts_into_the_adaptive_verdict(tmp_path, capsys)
     assert "recheck: 1 RK4 stops (1 diverged, 0 barrier crossed)" in printed
     assert "1 verdicts changed; diverged -> completed: 1" in printed
     assert cli.main(["plot-sweep", str(out), "--x", "gains.beta0", "--y", "gains.beta0"]) == 0
-    flag = tmp_path / "flag.toml"  # the same sweep, the recheck asked for on the command line
-    flag.write_text(path.read_text().replace("recheck = true\n", ""))
-    assert cli.main(["sweep", str(flag), "--out", str(tmp_path / "flag"), "--quiet", "--recheck"]) == 0
-    assert list(csv.DictReader((tmp_path / "flag" / "results.csv").open())) == rows
+    # The same sweep without the recheck key: rechecked by default, or RK4's alone on request.
+    unset = tmp_path / "unset.toml"
+    unset.write_text(path.read_text().replace("recheck = true\n", ""))
+    assert cli.main(["sweep", str(unset), "--out", str(tmp_path / "default"), "--quiet"]) == 0
+    assert list(csv.DictReader((tmp_path / "default" / "results.csv").open())) == rows
+    assert cli.main(["sweep", str(unset), "--out", str(tmp_path / "off"), "--quiet", "--no-recheck"]) == 0
+    plain = list(csv.DictReader((tmp_path / "off" / "results.csv").open()))
+    assert [row["status"] for row in plain] == ["completed", "diverged"] and "rechecked" not in plain[0]
+    assert cli.main(["sweep", str(path), "--out", str(tmp_path / "file_on"), "--quiet", "--no-recheck"]) == 0
+    assert list(csv.DictReader((tmp_path / "file_on" / "results.csv").open())) == plain
     # The literal model's escape stays an escape under the recheck.
     literal = sw.with_recheck(
         sw.parse_sweep(
