@@ -302,8 +302,12 @@ def reproduction(
     def survival_summary(rows):
         stop = [r["event_time"] if r["event_time"] not in (None, "") else r["final_time"] for r in rows]
         best = int(np.argmax(stop))
+        # How far the recheck's verdict moved each RK4 stop in time (rows as dicts or CSV cells).
+        rechecked = [r for r in rows if r.get("rechecked") in (True, "True")]
+        shift = [float(r["event_time"]) - float(r["rk4_event_time"]) for r in rechecked]
         return {
             "members": len(rows),
+            "recheck_shift": [float(np.median(shift)), min(shift), max(shift)] if shift else None,
             "completed": sum(r["status"] == "completed" for r in rows),
             "median_survival": float(np.median(stop)),
             "longest_survival": float(stop[best]),
@@ -527,8 +531,10 @@ def _recheck_paragraph(report: dict) -> str:
         "",
         (
             "The literal model's escapes hold: no RK4 stop of the literal model becomes a "
-            "completed run under error control. Stalled: the adaptive step fell below dt_min, a "
-            "finite-time escape. max_steps: the step budget ran out first, the pair crawling at "
+            "completed run under error control. Stalled: a finite-time escape, recognised from "
+            "the accepted steps' windows shrinking toward a finite time (the escape watch) or from "
+            "8 steps in a row forced at dt_min. Diverged: the state left the finite or threshold "
+            "range under error control. max_steps: the step budget ran out first, the pair crawling at "
             "tiny steps as the 1/ρ_i coupling makes the loop ever stiffer before it escapes; that "
             "is not a completed run either, but strictly it is 'no verdict within the budget'."
             if literal_completed == 0
@@ -612,7 +618,15 @@ def render_markdown(report: dict) -> str:
         f"{s['map_t_final']:g} s each: {eg['completed']} of {eg['members']} members survive; "
         f"median survival {eg['median_survival']:.3g} s, longest {eg['longest_survival']:.3g} s "
         f"(η = {float(eg['longest_member']['gains.eta']):.3g}, "
-        f"γ = {float(eg['longest_member']['gains.gamma']):.3g}).",
+        f"γ = {float(eg['longest_member']['gains.gamma']):.3g}). A member's survival is the "
+        "time of its verdict: the recheck's where RK4 stopped"
+        + (
+            " (the recheck's verdict time minus RK4's: median {:.3g} s, from {:.3g} to {:.3g} s).".format(
+                *eg["recheck_shift"]
+            )
+            if eg.get("recheck_shift")
+            else "."
+        ),
         "",
         "![survival over eta and gamma](repro_survival_eta_gamma.png)",
         "",
