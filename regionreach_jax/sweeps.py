@@ -583,10 +583,7 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     cfg = spec.base.config()
     padded = indices + [indices[0]] * (chunk - len(indices))
     params = member_params(spec, padded, dtype)
-    if spec.recheck is None:
-        batched = run_members(cfg, params)
-    else:
-        batched, last = run_members(cfg, params, keep_last=True)
+    batched, last = run_members(cfg, params, keep_last=True)  # last: for the recheck's hints
     rows = [_member_row(spec, i, m) for i, m in zip(indices, metric_rows(batched, metrics.fixed_dt(cfg)))]
     if spec.recheck is None:
         return rows
