@@ -840,9 +840,10 @@ def make_segment(cfg: Config, blocks: int, *, save: bool = True, attempt_cap: in
     :func:`spill` rows past the segment (where its last step ends); the saves ``first ..
     next_save - 1`` are the valid ones. Rows after a stop repeat the frozen state, as RK4's do.
 
-    ``attempt_cap`` (adaptive, ``save=False``): the segment also ends after that many
-    attempts, so that a member crawling in time cannot hold it open (the recheck's queue
-    refills and packs its slots at segment ends); no run's steps depend on where it ends.
+    ``attempt_cap`` (adaptive): the segment also ends after that many attempts, so that a
+    member crawling in time cannot hold it open (the recheck's queue refills and packs its
+    slots at segment ends; ``simulate`` updates its progress bar), with the saves ``first ..
+    next_save - 1`` valid; no run's steps depend on where it ends.
     """
     if cfg.adaptive:
         return _adaptive_segment(cfg, blocks, save=save, attempt_cap=attempt_cap)
@@ -894,7 +895,7 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
             return jax.tree.map(lambda buf, v: buf.at[index].set(v), rows, row)
 
         def body(loop):  # save=True is for single runs: the flags are scalars, a real cond
-            c, rows = loop
+            c, rows, count = loop
             before = c.clock.next_save
             c, (t0, h, y0, stages) = attempt(params, c)
 
@@ -906,11 +907,14 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
                 return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
 
             rows = jax.lax.cond(jnp.all(c.clock.next_save > before), write_saves, lambda r: r, rows)
-            return c, rows
+            return c, rows, count + 1
+
+        def going(loop):
+            return pending(loop[0]) if attempt_cap is None else pending(loop[0]) & (loop[2] < attempt_cap)
 
         shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
         empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
-        carry, rows = jax.lax.while_loop(lambda loop: pending(loop[0]), body, (carry, empty))
+        carry, rows, _ = jax.lax.while_loop(going, body, (carry, empty, jnp.zeros((), jnp.int32)))
         filled = jnp.arange(size) < carry.clock.next_save - first
         last = saved_row(cfg, params, carry)
         rows = jax.tree.map(
@@ -924,11 +928,19 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
 TRACE_COUNTS: dict[str, int] = {}
 
 
-@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "save"))
-def run_segment(params: Params, carry: Carry, *, cfg: Config, blocks: int, save: bool = True):
-    """Jitted :func:`make_segment` (one compile per ``(cfg, blocks, save)``, any values)."""
+@functools.partial(jax.jit, static_argnames=("cfg", "blocks", "save", "attempt_cap"))
+def run_segment(
+    params: Params,
+    carry: Carry,
+    *,
+    cfg: Config,
+    blocks: int,
+    save: bool = True,
+    attempt_cap: int | None = None,
+):
+    """Jitted :func:`make_segment` (one compile per ``(cfg, blocks, save, attempt_cap)``, any values)."""
     TRACE_COUNTS["run_segment"] = TRACE_COUNTS.get("run_segment", 0) + 1
-    return make_segment(cfg, blocks, save=save)(params, carry)
+    return make_segment(cfg, blocks, save=save, attempt_cap=attempt_cap)(params, carry)
 
 
 @functools.partial(jax.jit, static_argnames="cfg")

@@ -31,6 +31,11 @@ _TARGET_SEGMENTS = 50  # progress-bar updates of a long run
 # A segment is one call of the compiled loop, and each call costs 1-3 ms over its steps (the
 # step's worker threads wake again at each call): a short run takes few, long segments.
 _MIN_SEGMENT_STEPS = 5_000
+# An adaptive run's steps are not known ahead (tens of dt each on the paper's scenarios, so
+# 5,000 steps of dt held a few hundred attempts): its segments hold as many save times as a
+# row buffer of _ADAPTIVE_ROW_BYTES holds, and a call ends after _SEGMENT_ATTEMPTS attempts.
+_ADAPTIVE_ROW_BYTES = 8 * 2**20
+_SEGMENT_ATTEMPTS = 5_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -216,20 +221,21 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
     cfg = scenario.config(capacity)
     params = scenario.params(dtype)
-    blocks = segment_blocks(cfg)
     carry = integrate.start(params, cfg=cfg)
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.first_row(params, carry, cfg=cfg))]
+    blocks = segment_blocks(cfg, row_bytes=sum(a.nbytes for a in rows[0].values()))
+    cap = _SEGMENT_ATTEMPTS if cfg.adaptive else None
     bar = _progress_bar(progress, cfg.num_steps * cfg.dt, scenario.name)
     done_time = 0.0
     finished = False
     while not finished:
         start = carry
-        carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks)
+        carry, seg_rows = integrate.run_segment(params, carry, cfg=cfg, blocks=blocks, attempt_cap=cap)
         while carry.neighbors is not None and bool(carry.neighbors.overflow):
             # A capacity was too small: enlarge it and redo the segment (no pair is dropped).
             cfg = scenario.config(capacity=cfg.capacity.grown())
             start = integrate.rebuild_neighbors(params, start, cfg=cfg)
-            carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks)
+            carry, seg_rows = integrate.run_segment(params, start, cfg=cfg, blocks=blocks, attempt_cap=cap)
         status, next_save = int(carry.monitors.status), int(carry.clock.next_save)
         seg_rows = jax.tree.map(np.asarray, seg_rows)
         if status == integrate.RUNNING:  # an adaptive segment's rows may run past it: keep the saves
@@ -252,12 +258,17 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory), params, carry
 
 
-def segment_blocks(cfg: Config) -> int:
+def segment_blocks(cfg: Config, row_bytes: int = 0) -> int:
     """Save times per segment: at most :data:`_TARGET_SEGMENTS` segments, each of at least
-    :data:`_MIN_SEGMENT_STEPS` steps of ``dt`` (an adaptive run's steps are not known ahead)."""
+    :data:`_MIN_SEGMENT_STEPS` steps of ``dt``; an adaptive run's segment holds more where its
+    rows (``row_bytes`` each) fit :data:`_ADAPTIVE_ROW_BYTES` (its calls end after
+    :data:`_SEGMENT_ATTEMPTS` attempts instead: a 30 s paper run is one call, not six)."""
     total_blocks = integrate.num_blocks(cfg)
     least = -(-_MIN_SEGMENT_STEPS // cfg.save_every)
-    return min(total_blocks, max(-(-total_blocks // _TARGET_SEGMENTS), least))
+    blocks = max(-(-total_blocks // _TARGET_SEGMENTS), least)
+    if cfg.adaptive:
+        blocks = max(blocks, _ADAPTIVE_ROW_BYTES // max(row_bytes, 1))
+    return min(total_blocks, blocks)
 
 
 def _progress_bar(enabled: bool, total: float, name: str):

@@ -101,10 +101,11 @@ def test_segmented_simulate_equals_single_scan(paper_short, integrator, monkeypa
     from regionreach_jax import simulation
 
     monkeypatch.setattr(simulation, "_MIN_SEGMENT_STEPS", 1)
+    monkeypatch.setattr(simulation, "_ADAPTIVE_ROW_BYTES", 1)
     adaptive = {"options.integrator": "tsit5", "options.rtol": 1e-7} if integrator == "tsit5" else {}
     scenario = paper_short.replace(**adaptive)
     cfg, params = scenario.config(), scenario.params()
-    assert simulation.segment_blocks(cfg) == 2  # 100 saves in 50 segments
+    assert simulation.segment_blocks(cfg, row_bytes=1000) == 2  # 100 saves in 50 segments
     result = rr.simulate(scenario)
     _, rows = jax.jit(lambda p: integrate.rollout(cfg, p))(params)
     for name in ("t",) + controller.STATE_FIELDS:
@@ -116,8 +117,28 @@ def test_a_short_simulate_is_one_segment(paper_short):
 
     cfg = paper_short.config()
     assert simulation.segment_blocks(cfg) == integrate.num_blocks(cfg) == 100
-    long = paper_short.replace(t_final=300.0, save_every=10).config()  # 300,000 steps
-    assert simulation.segment_blocks(long) == 600  # 50 segments of 6,000 steps
+    long = paper_short.replace(t_final=300.0, save_every=10)  # 300,000 steps of dt
+    assert simulation.segment_blocks(long.config()) == 600  # 50 segments of 6,000 steps
+    # Adaptive: as many rows as fit the buffer's bytes (the calls end by attempts instead).
+    adaptive = long.replace(**{"options.integrator": "tsit5"}).config()
+    assert simulation.segment_blocks(adaptive, row_bytes=1024) == simulation._ADAPTIVE_ROW_BYTES // 1024
+    assert simulation.segment_blocks(adaptive, row_bytes=10**9) == 600  # never below RK4's
+
+
+@pytest.mark.parametrize("cap", [3, 10**6])
+def test_adaptive_segments_ended_by_attempts_change_no_row(paper_short, cap, monkeypatch):
+    """A segment that ends after ``attempt_cap`` attempts, between save times, leaves the
+    run and its rows as one uncapped call has them (3 attempts: dozens of calls)."""
+    from regionreach_jax import simulation
+
+    scenario = paper_short.replace(**{"options.integrator": "tsit5", "options.rtol": 1e-7})
+    monkeypatch.setattr(simulation, "_SEGMENT_ATTEMPTS", cap)
+    result = rr.simulate(scenario)
+    cfg, params = scenario.config(), scenario.params()
+    carry, rows = jax.jit(lambda p: integrate.rollout(cfg, p))(params)
+    for name in ("t",) + controller.STATE_FIELDS:
+        np.testing.assert_array_equal(result.trajectory[name], rows[name])
+    assert result.metrics["steps"] == int(carry.monitors.steps_done)
 
 
 def test_reference_acceleration_is_time_derivative_of_reference_velocity(paper):
