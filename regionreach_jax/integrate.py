@@ -881,21 +881,17 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
         def pending(c):
             return jnp.any(~finished(cfg, c) & (c.clock.next_save < end))
 
-        if not save and attempt_cap is None:
-            return jax.lax.while_loop(pending, lambda c: attempt(params, c), carry), None
-        if not save:
-            counted = jax.lax.while_loop(
-                lambda loop: pending(loop[0]) & (loop[1] < attempt_cap),
-                lambda loop: (attempt(params, loop[0]), loop[1] + 1),
-                (carry, jnp.zeros((), jnp.int32)),
-            )
-            return counted[0], None
+        def going(loop):
+            c, _, count = loop
+            return pending(c) if attempt_cap is None else pending(c) & (count < attempt_cap)
 
         def write(rows, index, row):
             return jax.tree.map(lambda buf, v: buf.at[index].set(v), rows, row)
 
         def body(loop):  # save=True is for single runs: the flags are scalars, a real cond
             c, rows, count = loop
+            if not save:
+                return attempt(params, c), None, count + 1
             before = c.clock.next_save
             c, (t0, h, y0, stages) = attempt(params, c)
 
@@ -909,12 +905,13 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
             rows = jax.lax.cond(jnp.all(c.clock.next_save > before), write_saves, lambda r: r, rows)
             return c, rows, count + 1
 
-        def going(loop):
-            return pending(loop[0]) if attempt_cap is None else pending(loop[0]) & (loop[2] < attempt_cap)
-
-        shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
-        empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
+        empty = None
+        if save:
+            shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
+            empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
         carry, rows, _ = jax.lax.while_loop(going, body, (carry, empty, jnp.zeros((), jnp.int32)))
+        if not save:
+            return carry, None
         filled = jnp.arange(size) < carry.clock.next_save - first
         last = saved_row(cfg, params, carry)
         rows = jax.tree.map(
