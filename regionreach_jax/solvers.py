@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -214,6 +215,40 @@ def rk4_adjoint(vector_field, dt):
     return step
 
 
+def _packing(tree, batch: tuple):
+    """``(pack, unpack)`` between pytrees shaped like ``tree`` and one array ``[D, *batch]``
+    (each leaf raveled over its own axes, the leaves concatenated), or ``None`` where the
+    leaves do not share one dtype and the trailing ``batch`` axes.
+
+    A stage loop then does its weighted sums, its stage update and its carry in one array
+    each, not one per state leaf: on XLA:CPU each of those is an instruction of the loop body
+    with a fixed cost (a Tsit5 attempt: 424 instructions per-leaf, 295 packed). The vector
+    field still sees the pytree; its slices fuse into the kernels that read them. ``lead``
+    prefixes axes (a stage axis) to both."""
+    leaves, treedef = jax.tree.flatten(tree)
+    batch = tuple(batch)
+    nb = len(batch)
+    shapes = [tuple(jnp.shape(leaf)) for leaf in leaves]
+    if len({jnp.result_type(leaf) for leaf in leaves}) != 1 or any(
+        len(shape) < nb or shape[len(shape) - nb :] != batch for shape in shapes
+    ):
+        return None
+    sizes = [math.prod(shape[: len(shape) - nb]) for shape in shapes]
+    starts = [int(start) for start in np.cumsum([0] + sizes[:-1])]
+
+    def pack(tree, lead=()):
+        parts = [jnp.reshape(leaf, lead + (-1,) + batch) for leaf in jax.tree.leaves(tree)]
+        return jnp.concatenate(parts, axis=len(lead))
+
+    def unpack(flat, lead=()):
+        def piece(start, size, shape):
+            return jax.lax.slice_in_dim(flat, start, start + size, axis=len(lead)).reshape(lead + shape)
+
+        return treedef.unflatten([piece(*entry) for entry in zip(starts, sizes, shapes)])
+
+    return pack, unpack
+
+
 def _empty_stages(y, count):
     """Every leaf of ``y`` with a leading stage axis of ``count`` zeros."""
     return jax.tree.map(lambda leaf: jnp.zeros((count,) + jnp.shape(leaf), jnp.result_type(leaf)), y)
@@ -237,6 +272,7 @@ def _stages(vector_field, t, y, h, args, nodes, rows, ks, *, first):
     The loop carries only the newest aux, and ``y_last`` is formed again after it from the
     stages: stacking every stage's aux and carrying each stage's input cost 30 loop
     instructions (454 against 424 for a tsit5 attempt) and 8-11 % of an attempt's time.
+    The stages are held packed (:func:`_packing`): 295 instructions, not 424.
     """
     count = jax.tree.leaves(ks)[0].shape[0]
     a = np.zeros((len(nodes), count))
@@ -244,25 +280,33 @@ def _stages(vector_field, t, y, h, args, nodes, rows, ks, *, first):
         a[i, : len(row)] = row
     nodes, a = np.asarray(nodes)[first:], a[first:]
     index = np.arange(first, first + len(nodes))
+    packing = _packing(y, jnp.shape(h))
+    if packing is None:  # leaves of several dtypes or batch shapes: one array per leaf
+        pack = unpack = lambda tree, lead=(): tree  # noqa: E731
+    else:
+        pack, unpack = packing
+    y_flat = pack(y)
+
+    def combine(row, ks):  # y + h Σ_j row_j k_j
+        return jax.tree.map(lambda yl, kl: yl + h * _weighted(row, kl), y_flat, ks)
 
     def body(carry, xs):
         ks, _ = carry
         i, c, row = xs
-        yi = jax.tree.map(lambda yl, kl: yl + h * _weighted(row, kl), y, ks)
-        ki, aux = vector_field(t + c * h, yi, args)
-        ks = jax.tree.map(lambda kl, new: jax.lax.dynamic_update_index_in_dim(kl, new, i, 0), ks, ki)
+        ki, aux = vector_field(t + c * h, unpack(combine(row, ks)), args)
+        ks = jax.tree.map(lambda kl, new: jax.lax.dynamic_update_index_in_dim(kl, new, i, 0), ks, pack(ki))
         return (ks, aux), None
 
     dtype = jnp.result_type(jax.tree.leaves(y)[0])
     xs = (jnp.asarray(index), jnp.asarray(nodes, dtype), jnp.asarray(a, dtype))
     aux_shape = jax.eval_shape(lambda: vector_field(t, y, args)[1])
     aux0 = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), aux_shape)
-    (ks, aux_last), _ = jax.lax.scan(body, (ks, aux0), xs)
+    (ks, aux_last), _ = jax.lax.scan(body, (pack(ks, (count,)), aux0), xs)
     # The last row's weight on the last stage is 0: leave that stage out (were it NaN, 0 · NaN
     # would spoil y_last).
     last_row = jnp.asarray(a[-1, : count - 1], dtype)
-    y_last = jax.tree.map(lambda yl, kl: yl + h * _weighted(last_row, kl[: count - 1]), y, ks)
-    return ks, y_last, aux_last
+    y_last = unpack(combine(last_row, jax.tree.map(lambda kl: kl[: count - 1], ks)))
+    return unpack(ks, (count,)), y_last, aux_last
 
 
 # ----------------------------------------------------------------------------- embedded pairs

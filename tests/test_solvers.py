@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 from conftest import closing_pair
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import regionreach_jax as rr
 from regionreach_jax import controller, ensemble, integrate, solvers
@@ -259,3 +261,36 @@ def test_recheck_on_an_adaptive_base_is_refused():
         sw.parse_sweep(
             {"base": "paper", "recheck": {"integrator": "rk4"}, "axes": {"gains.eta": {"values": [1.0]}}}
         )
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    shapes=st.lists(st.lists(st.integers(1, 3), max_size=2), min_size=1, max_size=4),
+    batch=st.lists(st.integers(1, 3), max_size=2),
+)
+def test_packing_round_trips_any_pytree_with_trailing_member_axes(shapes, batch):
+    """``_packing``: one ``[D, *B]`` array and back, exactly, with or without a stage axis."""
+    batch = tuple(batch)
+    rng = np.random.default_rng(0)
+    tree = {f"leaf{i}": jnp.asarray(rng.normal(size=tuple(s) + batch)) for i, s in enumerate(shapes)}
+    pack, unpack = solvers._packing(tree, batch)
+    flat = pack(tree)
+    assert flat.shape == (sum(int(np.prod(s)) for s in shapes),) + batch
+    jax.tree.map(np.testing.assert_array_equal, unpack(flat), tree)
+    stacked = jax.tree.map(lambda leaf: jnp.stack([leaf, 2 * leaf]), tree)
+    jax.tree.map(np.testing.assert_array_equal, unpack(pack(stacked, (2,)), (2,)), stacked)
+    mixed = dict(tree, other=jnp.zeros(batch, jnp.float32))
+    assert solvers._packing(mixed, batch) is None  # two dtypes: the per-leaf path
+
+
+def test_packed_stages_equal_the_per_leaf_stages(monkeypatch):
+    """The pairs' stages held as one packed array give the per-leaf path's step, error and
+    stages bit for bit: the same arithmetic on the same numbers (two leaves, 3 members)."""
+    step = solvers.embedded_step(solvers.TSIT5, _pendulum)
+    y0 = {"q": jnp.array([1.0, 0.5, -2.0]), "p": jnp.array([0.0, 0.3, 1.1])}
+    h = jnp.array([0.1, 0.05, 0.2])
+    k1, _ = _pendulum(0.0, y0, None)
+    packed = jax.jit(lambda y: step(0.0, y, h, None, k1))(y0)
+    monkeypatch.setattr(solvers, "_packing", lambda tree, batch: None)
+    per_leaf = jax.jit(lambda y: step(0.0, y, h, None, k1))(y0)
+    jax.tree.map(np.testing.assert_array_equal, packed, per_leaf)
