@@ -182,3 +182,28 @@ def test_step_cost_counts_the_instructions_of_the_loop_body():
     for counts in (small, large, *nested):
         kinds = counts["fusions"] + counts["copies"] + counts["custom_calls"] + counts["others"]
         assert counts["instructions"] == kinds
+
+
+def test_step_profile_attributes_each_instruction_to_its_part_of_the_model():
+    """``benchmarks/step_profile.py``: an instruction counts for the package file of its root
+    operation; the trace gives a time for instructions of the compiled module only."""
+    from step_profile import source_parts, traced_thunks
+
+    from regionreach_jax import robots
+    from regionreach_jax.graph import neighbor_sum
+
+    model = robots.get_model("two_link")
+    graph = rr.preset("paper").params().graph
+
+    def step(x):
+        geo = robots.geometry(model, x)
+        return neighbor_sum(graph, x) * geo[0][:, None]
+
+    run = jax.jit(lambda x: jax.lax.fori_loop(0, 50, lambda _, y: step(y), x))
+    compiled = run.lower(jnp.ones((8, 2))).compile()
+    text = compiled.as_text()
+    parts = {part for part, _ in source_parts(text).values()}
+    assert {"robot model", "graph sums"} <= parts
+    micros, calls, wall = traced_thunks(lambda: compiled(jnp.ones((8, 2))), text)
+    assert micros and set(micros) <= set(source_parts(text)) and wall > 0
+    assert all(calls[name] >= 1 and micros[name] >= 0 for name in micros)
