@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import functools
 import hashlib
 import json
 import math
@@ -218,10 +217,17 @@ def _member_spec(leaf):
     return ensemble._member_spec(leaf, False)
 
 
-@functools.partial(
-    jax.jit,
-    static_argnames=("cfg", "settings", "checkpoint_every", "parameters", "block_size", "mesh", "gradient"),
-)
+CPU_GRADIENT_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+"""XLA:CPU's options for the population's gradient program: its older loop emitters. Measured
+on the 64-member batch of ``benchmarks/gradient_cost.py``: in one process, 1,000 steps, 5
+interleaved rounds, the gradient 1.53x faster (1.42-1.58 per round); in fresh processes,
+10,000 steps, 1.54x (15.3 against 23.7 s) and 515 against 844 MB peak. Not for the forward
+programs: the batched forward moved by 0.94-1.14x (within the noise), single rollouts were
+slower (0.76-0.94x). Results move by round-off (a gradient by 2e-13 relative)."""
+
+_POPULATION_STATIC = ("cfg", "settings", "checkpoint_every", "parameters", "block_size", "mesh", "gradient")
+
+
 def _population_loss(
     u,
     base: Params,
@@ -283,6 +289,18 @@ def _population_loss(
     )
 
 
+_POPULATION_ANY = jax.jit(_population_loss, static_argnames=_POPULATION_STATIC)
+_POPULATION_GRADIENT_CPU = jax.jit(
+    _population_loss, static_argnames=_POPULATION_STATIC, compiler_options=CPU_GRADIENT_OPTIONS
+)
+
+
+def _population_program(gradient: bool):
+    """The jitted :func:`_population_loss` for JAX's default backend (on a CPU, the gradient's
+    with :data:`CPU_GRADIENT_OPTIONS`)."""
+    return _POPULATION_GRADIENT_CPU if gradient and jax.default_backend() == "cpu" else _POPULATION_ANY
+
+
 class Engine:
     """Losses (and gradients) of a population of ``size`` members in one compiled program.
 
@@ -324,7 +342,7 @@ class Engine:
             u = {key: jnp.repeat(jnp.asarray(v), repeat, axis=-1) for key, v in u.items()}
             frozen = np.repeat(frozen, repeat)
         padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.lanes, bool)])
-        values, terms, grads = _population_loss(
+        values, terms, grads = _population_program(gradient)(
             ensemble._pad_members(u, self.padded),  # copies of the last member
             self.base,
             padded_frozen,
