@@ -153,7 +153,11 @@ def test_a_frozen_members_gradient_is_exactly_zero_and_a_diverging_one_spoils_no
     u = {k: jnp.stack([v, v - 0.1, v], axis=-1) for k, v in u0.items()}
     engine = pop.Engine(spec, 3, jnp.float64)
     values, terms, grads = engine(u, np.array([False, False, True]))
-    single = tune_lib.objective(spec, gradient=True)
+    # The reference compiled as the population's gradient program is (its loop emitters change
+    # the last bits, and these escaping runs grow them: 1.4e-5 in the loss, 6e-3 in a
+    # gradient, measured against the default emitters; the same options: 0 and 2e-13).
+    options = pop.CPU_GRADIENT_OPTIONS if jax.default_backend() == "cpu" else None
+    single = jax.jit(tune_lib.objective(spec, gradient=True, jit=False), compiler_options=options)
     for m in (0, 1):
         (value, _), g = single({k: v[..., m] for k, v in u.items()})
         assert float(values[m]) == pytest.approx(float(value), rel=1e-12)
