@@ -10,11 +10,12 @@ controller's own algebra (``controller.py``), the solver and its bookkeeping
 (``solvers.py``, ``integrate.py``), and copies of the loop's carry (no source). A fusion
 holds operations from several parts and counts for the part of its root.
 
-Rows: ``rk4`` (the paper preset, one run, and ``--members`` of them as one member block,
-K_11 spread over [2.9, 3.1]); ``tsit5`` (``paper-stabilized`` at rtol 1e-6, one run); and
-``gradient`` (the tuner's loss on ``paper-stabilized``, reverse mode, one run; its steps
-include the checkpointed recompute and the reverse pass). Times are per step (per attempt
-for Tsit5) of the loop. The trace's thunk times add up to more than the wall time the
+Rows: ``rk4`` (the paper preset, one run) and ``block`` (``--members`` of them as one member
+block, K_11 spread over [2.9, 3.1]); ``tsit5`` (``paper-stabilized`` at rtol 1e-6, one run);
+``vjp`` and ``block-vjp`` (the vector field's vjp in the state and every float parameter, as
+a reverse stage takes it, one run and one block; a ``custom_vjp``'s backward pass keeps no
+source lines, so the tuner's own gradient program cannot be attributed). Times are per step
+(per attempt for Tsit5, per vjp) of the loop. The trace's thunk times add up to more than the wall time the
 profiler leaves (it costs about a microsecond per recorded thunk, and the runtime runs
 independent thunks side by side on two cores), so the table gives each part's share of
 the traced thunk time beside the untraced µs per step; read the shares, not the sums.
@@ -43,6 +44,9 @@ import jax.numpy as jnp  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from regionreach_jax import integrate, sweeps  # noqa: E402
+
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from timing import best_time, write_json  # noqa: E402
 
 PARTS = {
     "robots.py": "robot model",
@@ -115,9 +119,9 @@ def source_parts(hlo_text: str) -> dict[str, tuple[str, str]]:
     return parts
 
 
-def traced_thunks(run, hlo_text: str) -> tuple[dict, dict, float]:
-    """Run ``run`` once under the profiler: µs and calls per instruction, and the wall time."""
-    names = source_parts(hlo_text)
+def traced_thunks(run, names) -> tuple[dict, dict, float]:
+    """Run ``run`` once under the profiler: µs and calls of each instruction in ``names`` (the
+    compiled module's, as :func:`source_parts` gives them), and the wall time."""
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()
         with jax.profiler.trace(folder, create_perfetto_trace=True):
@@ -132,21 +136,16 @@ def traced_thunks(run, hlo_text: str) -> tuple[dict, dict, float]:
     return micros, calls, wall
 
 
-def best_of(run, repeats=3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(run())
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def profile(kind: str, members: int, run, steps: int, hlo_text: str, top: int) -> dict:
     """One row: untraced µs per step, each part's share of the traced thunk time, top thunks."""
-    jax.block_until_ready(run())
-    untraced = best_of(run)
-    micros, calls, _ = traced_thunks(run, hlo_text)
+
+    def blocking():
+        jax.block_until_ready(run())
+
+    blocking()
+    untraced = best_time(blocking, 3)
     names = source_parts(hlo_text)
+    micros, calls, _ = traced_thunks(run, names)
     total = sum(micros.values())
     by_part = collections.defaultdict(lambda: [0.0, 0])
     for name, value in micros.items():
@@ -255,10 +254,7 @@ def main(argv=None) -> dict:
         rows.append(makers[name]())
         print_row(rows[-1])
     result = {"backend": jax.default_backend(), "steps": args.steps, "rows": rows}
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
-    return result
+    return write_json(args.json, result)
 
 
 if __name__ == "__main__":

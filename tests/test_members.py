@@ -201,9 +201,8 @@ def test_step_profile_attributes_each_instruction_to_its_part_of_the_model():
 
     run = jax.jit(lambda x: jax.lax.fori_loop(0, 50, lambda _, y: step(y), x))
     compiled = run.lower(jnp.ones((8, 2))).compile()
-    text = compiled.as_text()
-    parts = {part for part, _ in source_parts(text).values()}
-    assert {"robot model", "graph sums"} <= parts
-    micros, calls, wall = traced_thunks(lambda: compiled(jnp.ones((8, 2))), text)
-    assert micros and set(micros) <= set(source_parts(text)) and wall > 0
+    names = source_parts(compiled.as_text())
+    assert {"robot model", "graph sums"} <= {part for part, _ in names.values()}
+    micros, calls, wall = traced_thunks(lambda: compiled(jnp.ones((8, 2))), names)
+    assert micros and set(micros) <= set(names) and wall > 0
     assert all(calls[name] >= 1 and micros[name] >= 0 for name in micros)
