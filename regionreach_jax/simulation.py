@@ -13,6 +13,7 @@ import functools
 import json
 import math
 import pathlib
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -36,6 +37,32 @@ _MIN_SEGMENT_STEPS = 5_000
 # row buffer of _ADAPTIVE_ROW_BYTES holds, and a call ends after _SEGMENT_ATTEMPTS attempts.
 _ADAPTIVE_ROW_BYTES = 8 * 2**20
 _SEGMENT_ATTEMPTS = 5_000
+
+
+# Below this many ulps of the state's dtype an adaptive pair's error estimate is mostly
+# round-off. Measured on paper-stabilized (tsit5, 30 s) in float32 against float64: 1.9x the
+# attempts at rtol 1e-4 (840 ulps), 4x at 3e-5, 8x at 1e-5, 33x at 1e-6, a quarter rejected.
+ROUNDOFF_ULPS = 1000
+
+
+def roundoff_warning(rtol: float, dtype, where: str = "options.rtol") -> str | None:
+    """The warning for an adaptive tolerance too close to ``dtype``'s resolution, or None."""
+    eps = float(jnp.finfo(dtype).eps)
+    if rtol >= ROUNDOFF_ULPS * eps:
+        return None
+    return (
+        f"{where} = {rtol:g} is within {ROUNDOFF_ULPS} ulps of {jnp.dtype(dtype).name} ({eps:.1e}): "
+        "the adaptive pair's error estimate is then mostly round-off, so it rejects and shrinks "
+        "steps (paper-stabilized in float32 takes 1.9x the attempts of float64 at rtol 1e-4, "
+        "33x at 1e-6); run float64 (the CLI's default) or raise the tolerance"
+    )
+
+
+def warn_if_roundoff_bound(cfg: Config, dtype, where: str = "options.rtol") -> None:
+    """Warn (:func:`roundoff_warning`) when ``cfg`` is adaptive and its rtol is too tight."""
+    message = roundoff_warning(cfg.control.rtol, dtype, where) if cfg.adaptive else None
+    if message:
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,6 +247,7 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
     cfg = scenario.config(capacity)
+    warn_if_roundoff_bound(cfg, dtype)
     params = scenario.params(dtype)
     carry = integrate.start(params, cfg=cfg)
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.first_row(params, carry, cfg=cfg))]

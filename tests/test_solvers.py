@@ -2,6 +2,8 @@
 reference, saves on the save grid, per-member steps in ensembles, the stopping statuses,
 barrier location inside a step, the stiffness hint, and bad solver options."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -225,6 +227,45 @@ def test_stiffness_hint_estimates_the_jacobians_spectral_radius(paper_short):
 def test_bad_solver_options_name_the_key(paper, overrides, match):
     with pytest.raises(ValueError, match=match):
         paper.replace(**overrides)
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop(*args, **kwargs):
+    raise _Stop
+
+
+def test_an_adaptive_tolerance_near_the_dtypes_round_off_is_warned_about(paper, monkeypatch):
+    """An rtol within 1000 ulps of the state's dtype is warned about (float32 at rtol 1e-6 took
+    33x the attempts of float64 on paper-stabilized), before anything runs; float64 at the
+    same tolerances and fixed-step runs are not. The runs themselves are stopped at their
+    start here (no compile): only the warning is under test."""
+    sim = rr.simulation
+    assert "options.rtol = 1e-06" in sim.roundoff_warning(1e-6, jnp.float32)
+    assert sim.roundoff_warning(1e-4, jnp.float32) is not None  # 840 ulps
+    assert sim.roundoff_warning(2e-4, jnp.float32) is None
+    assert sim.roundoff_warning(1e-8, jnp.float64) is None
+    assert sim.roundoff_warning(1e-13, jnp.float64) is not None
+    monkeypatch.setattr(sim.integrate, "start", _stop)
+    with pytest.warns(RuntimeWarning, match=r"options\.rtol = 1e-06 is within 1000 ulps of float32"):
+        with pytest.raises(_Stop):
+            tight = paper.replace(**{"options.integrator": "tsit5", "options.rtol": 1e-6})
+            rr.simulate(tight, dtype=jnp.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for scenario, dtype in ((paper, jnp.float32), (paper.replace(**ADAPTIVE), jnp.float64)):
+            with pytest.raises(_Stop):
+                rr.simulate(scenario, dtype=dtype)
+    # A sweep: its base, and a recheck asked for in float32 (rtol 1e-8).
+    monkeypatch.setattr(sw, "run_chunk_rows", lambda *args: [])
+    asked = sw.parse_sweep({"base": "paper", "recheck": True, "axes": {"gains.eta": {"values": [1.0]}}})
+    with pytest.warns(RuntimeWarning, match=r"recheck\.rtol = 1e-08 is within 1000 ulps of float32"):
+        sw.sweep(asked, dtype=jnp.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sw.sweep(asked, dtype=jnp.float64)
 
 
 def test_sweeps_recheck_by_default_where_the_recheck_can_run():
