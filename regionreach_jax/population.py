@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import cmaes, ensemble, metrics
+from . import cmaes, ensemble, metrics, simulation
 from . import members as members_lib
 from . import sweeps as sweep_lib
 from .controller import Config, Params
@@ -1073,6 +1073,8 @@ def tune(
     meeting every claim at the horizon rerun over that long; the choice prefers those that
     still meet them). ``kwargs`` go to :func:`tune_population` (``steps``, ``dtype``,
     ``progress``, ``max_steps``, ``finish``, ``budget_s``, ``starts``)."""
+    dtype = jnp.dtype(kwargs.get("dtype") or jnp.result_type(float))
+    simulation.warn_if_roundoff_bound(spec.base.config(), dtype)
     if confirm_t_final is not None:
         value = confirm_horizon(confirm_t_final, spec.base, "--confirm-t-final")
         spec = dataclasses.replace(spec, confirm_t_final=value)

@@ -266,6 +266,13 @@ def test_an_adaptive_tolerance_near_the_dtypes_round_off_is_warned_about(paper, 
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sw.sweep(asked, dtype=jnp.float64)
+    # The tuner, over an adaptive base.
+    monkeypatch.setattr(rr.population, "tune_population", _stop)
+    adaptive = {"options.integrator": "tsit5", "options.rtol": 1e-6, "t_final": 0.1}
+    tune = rr.tuning.parse_tune({"base": "paper", "overrides": adaptive, "parameters": {"gains.eta": {}}})
+    with pytest.warns(RuntimeWarning, match=r"options\.rtol = 1e-06 is within 1000 ulps of float32"):
+        with pytest.raises(_Stop):
+            rr.population.tune(tune, dtype=jnp.float32)
 
 
 def test_sweeps_recheck_by_default_where_the_recheck_can_run():
