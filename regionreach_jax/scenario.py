@@ -20,6 +20,7 @@ import pathlib
 import tomllib
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import tomli_w
@@ -494,9 +495,10 @@ def _graph_from_resolved(data: dict, dtype=None) -> graph_lib.Graph:
 
 
 def _host_array(value, dtype):
-    """``value`` as a device array of ``dtype``, converted on the host: ``jnp.asarray(v,
-    dtype)`` compiles a conversion program per shape (9 for one scenario, at every start)."""
-    return jnp.asarray(np.asarray(value, dtype=np.dtype(dtype)), dtype=dtype)
+    """``value`` as a NumPy array of ``dtype``, for one transfer of the whole tree later:
+    ``jnp.asarray(v, dtype)`` compiles a conversion program per shape (9 for one scenario,
+    at every start), and one transfer per leaf cost 7 ms a scenario against 2 ms."""
+    return np.asarray(value, dtype=np.dtype(dtype))
 
 
 def _per_robot(value, n, dtype):
@@ -597,7 +599,7 @@ class Scenario:
         ref = reference_numbers(d["region"]["reference"], self.dim)
         gains = d["gains"]
         arr = lambda v: _host_array(v, dtype)  # noqa: E731
-        return Params(
+        params = Params(
             theta=_per_robot(d["robots"]["theta"], n, dtype),
             K=arr(gains["K"]),
             Gamma=arr(gains["Gamma"]),
@@ -626,6 +628,7 @@ class Scenario:
             divergence_threshold=arr(d["options"]["divergence_threshold"]),
             mods=Modifications(**{k: arr(d["modifications"][k]) for k in MODIFICATION_NUMBERS}),
         )
+        return jax.device_put(params)
 
     def to_toml(self) -> str:
         return tomli_w.dumps(self.data)

@@ -280,7 +280,8 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
         bar.close()
     trajectory = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
     keep = np.concatenate([[True], np.diff(trajectory["t"]) > 0])
-    trajectory = {k: v[keep] for k, v in trajectory.items()}
+    if not keep.all():  # (a copy of every row otherwise: 4 ms of a 0.2 s tsit5 run)
+        trajectory = {k: v[keep] for k, v in trajectory.items()}
     summary = metrics.summarize_jit(params, carry, cfg=cfg)
     result_metrics = metrics.to_python(summary, dt=metrics.fixed_dt(cfg))
     return Result(scenario=scenario, config=cfg, metrics=result_metrics, trajectory=trajectory), params, carry
