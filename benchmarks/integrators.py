@@ -2,7 +2,7 @@
 trustworthy verdicts cost in a sweep.
 
 (a) ``single``: ``paper-stabilized`` over 30 s. RK4 at dt = 1e-3, 5e-4, 1e-4 and tsit5 /
-    dopri5 at rtol 1e-4, 1e-6, 3e-7, 1e-8 (atol 1e-9), all saving every 0.01 s. Wall time of
+    dopri5 at rtol 1e-4, 1e-6, 9e-7, 3e-7, 1e-8 (atol 1e-9), all saving every 0.01 s. Wall time of
     ``simulate`` after its compile (repeats interleaved; median and spread), accepted and
     rejected steps, and the largest |final state entry - reference|, the reference being
     tsit5 at rtol = atol = 1e-12 (RK4 at dt = 1e-4 is 3.7e-6 from it: the model's kinks,
@@ -54,7 +54,8 @@ def single_cases() -> list[dict]:
     cases += [
         {"integrator": name, "dt": 1e-3, "rtol": rtol}
         for name in ("tsit5", "dopri5")
-        for rtol in (1e-4, 1e-6, 3e-7, 1e-8)  # 3e-7: tsit5's error first below RK4 dt = 1e-3's
+        # 9e-7: where tsit5's error first falls below RK4 dt = 1e-3's (at 1e-6 it is 1.03x)
+        for rtol in (1e-4, 1e-6, 9e-7, 3e-7, 1e-8)
     ]
     return cases
 
