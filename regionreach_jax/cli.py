@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+import warnings
 
 
 def _enable_dtype(f32: bool):
@@ -397,16 +398,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _terse(show):
+    """``warnings.showwarning`` printing the package's own warnings as one line, as errors are
+    (a source line of ``simulation.py`` tells a command-line user nothing); others as before."""
+    package = pathlib.Path(__file__).resolve().parent
+
+    def shown(message, category, filename, lineno, file=None, line=None):
+        if package in pathlib.Path(filename).resolve().parents:
+            print(f"regionreach: warning: {message}", file=sys.stderr)
+        else:
+            show(message, category, filename, lineno, file, line)
+
+    return shown
+
+
 def main(argv=None) -> int:
     args, extra = build_parser().parse_known_args(argv)
     args.own_process = argv is None  # the console script, not a call from Python
     if extra and args.func is not cmd_bench:
         build_parser().parse_args(argv)  # reports the unknown arguments and exits
-    try:
-        return args.func(args, extra) if args.func is cmd_bench else args.func(args)
-    except (ValueError, FileNotFoundError) as err:
-        print(f"regionreach: error: {err}", file=sys.stderr)
-        return 2
+    with warnings.catch_warnings():
+        warnings.showwarning = _terse(warnings.showwarning)
+        try:
+            return args.func(args, extra) if args.func is cmd_bench else args.func(args)
+        except (ValueError, FileNotFoundError) as err:
+            print(f"regionreach: error: {err}", file=sys.stderr)
+            return 2
 
 
 if __name__ == "__main__":

@@ -130,6 +130,21 @@ def test_cli_simulate_writes_every_output(tmp_path, capsys):
     assert "Fig. 1 claims" in printed and "theorem condition" in printed
 
 
+def test_cli_prints_the_packages_warnings_as_one_line(tmp_path, capsys, monkeypatch):
+    """A float32 Tsit5 run at rtol 1e-6 is warned about as ``regionreach: warning: ...`` on
+    stderr, one line, no source line (the run is stopped at its start: no compile)."""
+
+    def stop(*args, **kwargs):
+        raise ValueError("stopped before the run")
+
+    monkeypatch.setattr(rr.simulation.integrate, "start", stop)
+    flags = ["--preset", "paper-stabilized", "--integrator", "tsit5", "--rtol", "1e-6", "--f32"]
+    assert cli.main(["simulate", *flags, "--out", str(tmp_path / "o"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0].startswith("regionreach: warning: options.rtol = 1e-06 is within 1000 ulps of float32")
+    assert err[1:] == ["regionreach: error: stopped before the run"]
+
+
 def test_cli_reports_bad_input(tmp_path, capsys):
     bad = tmp_path / "s.toml"
     bad.write_text("[gains]\nK = [1.0]\n")
