@@ -58,11 +58,15 @@ def roundoff_warning(rtol: float, dtype, where: str = "options.rtol") -> str | N
     )
 
 
-def warn_if_roundoff_bound(cfg: Config, dtype, where: str = "options.rtol") -> None:
-    """Warn (:func:`roundoff_warning`) when ``cfg`` is adaptive and its rtol is too tight."""
-    message = roundoff_warning(cfg.control.rtol, dtype, where) if cfg.adaptive else None
-    if message:
-        warnings.warn(message, RuntimeWarning, stacklevel=3)
+def warn_if_roundoff_bound(cfg: Config, dtype, recheck: dict | None = None) -> None:
+    """Warn (:func:`roundoff_warning`, pointing at the caller's caller) when ``cfg`` is
+    adaptive and its rtol is too tight for ``dtype``, or the ``recheck`` options' rtol is."""
+    tolerances = {"options.rtol": cfg.control.rtol if cfg.adaptive else None}
+    tolerances["recheck.rtol"] = recheck["rtol"] if recheck else None
+    for where, rtol in tolerances.items():
+        message = None if rtol is None else roundoff_warning(rtol, dtype, where)
+        if message:
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,10 +202,10 @@ def simulate(
       A :class:`Result`. Events (barrier crossed, divergence) do not raise: they are in
       ``result.metrics`` and ``result.event``; call ``result.raise_if_failed()`` to raise.
     """
+    cfg = scenario.config(capacity)
+    options = recheck_options(recheck, scenario) if recheck is not False and not cfg.adaptive else None
+    warn_if_roundoff_bound(cfg, jnp.dtype(dtype or jnp.result_type(float)), options)
     result, params, carry = _integrate(scenario, dtype, progress, capacity)
-    options = (
-        recheck_options(recheck, scenario) if recheck is not False and not result.config.adaptive else None
-    )
     if options is None or result.metrics["status"] not in RK4_STOPS:
         return result
     rerun_scenario = scenario.replace(**{f"options.{k}": v for k, v in options.items()})
@@ -247,7 +251,6 @@ def _integrate(scenario: Scenario, dtype, progress: bool, capacity) -> tuple[Res
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         raise ValueError("dtype float64 needs jax.config.update('jax_enable_x64', True) first")
     cfg = scenario.config(capacity)
-    warn_if_roundoff_bound(cfg, dtype)
     params = scenario.params(dtype)
     carry = integrate.start(params, cfg=cfg)
     rows = [jax.tree.map(lambda a: np.asarray(a)[None], integrate.first_row(params, carry, cfg=cfg))]

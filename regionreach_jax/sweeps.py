@@ -30,7 +30,6 @@ import signal
 import socket
 import time
 import tomllib
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -529,11 +528,7 @@ def sweep(
     """
     dtype = jnp.dtype(dtype or jnp.result_type(float))
     spec = spec.for_dtype(dtype)
-    simulation.warn_if_roundoff_bound(spec.base.config(), dtype)
-    if spec.recheck is not None:
-        message = simulation.roundoff_warning(spec.recheck["rtol"], dtype, "recheck.rtol")
-        if message:
-            warnings.warn(message, RuntimeWarning, stacklevel=2)
+    simulation.warn_if_roundoff_bound(spec.base.config(), dtype, spec.recheck)
     if out_dir is None:
         if process is not None or executor is not None:
             raise ValueError("process, executor: a sweep shared by processes needs an out_dir to meet in")

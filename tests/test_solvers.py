@@ -253,6 +253,9 @@ def test_an_adaptive_tolerance_near_the_dtypes_round_off_is_warned_about(paper, 
         with pytest.raises(_Stop):
             tight = paper.replace(**{"options.integrator": "tsit5", "options.rtol": 1e-6})
             rr.simulate(tight, dtype=jnp.float32)
+    with pytest.warns(RuntimeWarning, match=r"recheck\.rtol = 1e-08 is within 1000 ulps of float32"):
+        with pytest.raises(_Stop):
+            rr.simulate(paper, dtype=jnp.float32, recheck=True)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for scenario, dtype in ((paper, jnp.float32), (paper.replace(**ADAPTIVE), jnp.float64)):
