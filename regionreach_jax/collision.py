@@ -20,6 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .graph import take_rows
+
 
 def pair_potential(s, r, R) -> jax.Array:
     """``V_ij`` as a function of the squared distance ``s``; 0 outside ``r^2 < s < R^2``."""
@@ -70,13 +72,16 @@ def _cyclic_pairs(num_robots: int):
 def _cyclic_differences(x):
     """``x_i - x_{(i + k) mod N}``, ``[K, N, n, *B]``, with :func:`_cyclic_pairs`' ``back`` and ``once``."""
     partner, back, once = _cyclic_pairs(x.shape[0])
-    return x[None] - x[partner], back, once
+    return x[None] - take_rows(x, partner), back, once
 
 
 def _from_partners(values, back):
     """``[K, N, ...]`` per-pair values seen from the other end: row ``k``, robot ``j`` gets
     the value of the pair ``((j - k) mod N, j)``."""
-    return values[np.arange(values.shape[0])[:, None], back]
+    rows, robots = back.shape
+    flat = (np.arange(rows)[:, None] * robots + back).reshape(-1)  # a permutation of the K N entries
+    picked = take_rows(values.reshape((rows * robots,) + values.shape[2:]), flat)
+    return picked.reshape(values.shape)
 
 
 def all_pairs_forces(x, r, R) -> jax.Array:

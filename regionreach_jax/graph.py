@@ -8,8 +8,16 @@ Paper symbols (docs/MODEL.md "Graph"):
   theorem's sufficient condition ``η >= δ0 / λ_min(L + Λ)``.
 
 The graph is stored as a *directed* edge list holding each undirected edge twice, so sums
-over neighbours are one ``jax.ops.segment_sum`` over edges (no dense ``N x N`` matrix):
-``Σ_j a_ij (q_i - q_j) = segment_sum(a * (q[receivers] - q[senders]), receivers, N)``.
+over neighbours are sums over edges (no dense ``N x N`` matrix):
+``Σ_j a_ij (q_i - q_j) = Σ_{e: receiver(e) = i} a_e (q[receivers[e]] - q[senders[e]])``.
+
+Both ways between robots and edges are gathers, never scatters: the edges of each robot sit in
+fixed-width slot tables (``receiver_slots``, ``sender_slots``), and the two linear operations
+:func:`to_edges` (robots -> edges) and :func:`from_edges` (edges -> robots, a sum over slots)
+are JAX primitives that are each other's transpose. A scatter would stop XLA:CPU from
+compiling a whole time-stepping loop into one kernel (its small-loop hoisting pass skips loops
+that hold one), which is most of a step's cost on a CPU; a plain gather's reverse pass is a
+scatter, hence the primitives.
 
 Builders and validation run on the host in NumPy/SciPy (they are structure, not physics).
 """
@@ -24,6 +32,8 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
+from jax.extend.core import Primitive
+from jax.interpreters import ad, batching, mlir
 
 
 @jax.tree_util.register_dataclass
@@ -36,15 +46,20 @@ class Graph:
       receivers: ``[E]`` int32, the ``i`` of each directed edge.
       weights: ``[E, *B]`` float, ``a_ij`` (the same value on both directions of an edge).
       pin: ``[N, *B]`` float, ``a_i0``.
+      receiver_slots: ``[N, D]`` int32, the edges whose receiver is robot ``i``, in edge
+        order, padded with ``E`` (``D``: the largest degree, at least 1).
+      sender_slots: ``[N, D]`` int32, the same for senders.
 
-    ``senders`` and ``receivers`` are structure: members of an ensemble share them, while
-    the weights may carry trailing member axes ``*B``.
+    The integer fields are structure: members of an ensemble share them, while the weights
+    may carry trailing member axes ``*B``.
     """
 
     senders: jax.Array
     receivers: jax.Array
     weights: jax.Array
     pin: jax.Array
+    receiver_slots: jax.Array
+    sender_slots: jax.Array
 
     @property
     def num_robots(self) -> int:
@@ -52,7 +67,7 @@ class Graph:
 
 
 def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - other) -> jax.Array:
-    """``Σ_j a_ij fn(q_i, q_j)`` for every robot ``i``, as one segment sum over edges.
+    """``Σ_j a_ij fn(q_i, q_j)`` for every robot ``i``, as one sum over edges.
 
     Args:
       graph: the communication graph.
@@ -62,15 +77,120 @@ def neighbor_sum(graph: Graph, values: jax.Array, fn=lambda own, other: own - ot
     Returns:
       ``[N, ...]`` array of neighbour sums.
     """
-    own = values[graph.receivers]
-    other = values[graph.senders]
+    own = to_edges(values, graph.receivers, graph.receiver_slots)
+    other = to_edges(values, graph.senders, graph.sender_slots)
     term = fn(own, other)
     weights = graph.weights  # [E, *B]: a component axis of the term sits between E and *B
     if term.ndim > weights.ndim:
         weights = jnp.expand_dims(weights, 1)
-    return jax.ops.segment_sum(
-        weights * term, graph.receivers, num_segments=graph.num_robots, indices_are_sorted=True
+    return from_edges(weights * term, graph.receivers, graph.receiver_slots)
+
+
+def to_edges(values: jax.Array, index: jax.Array, slots: jax.Array) -> jax.Array:
+    """``values[index]``: ``[N, ...]`` per robot to ``[E, ...]`` per edge (``slots``: the
+    slot table of ``index``, for the transpose)."""
+    return _to_edges_p.bind(values, index, slots)
+
+
+def from_edges(edge_values: jax.Array, index: jax.Array, slots: jax.Array) -> jax.Array:
+    """``Σ_{e: index[e] = i} edge_values[e]`` for every robot ``i`` (``[E, ...]`` to
+    ``[N, ...]``), summed in edge order over the slot table ``slots`` of ``index``."""
+    return _from_edges_p.bind(edge_values, index, slots)
+
+
+def take_rows(values: jax.Array, index: np.ndarray) -> jax.Array:
+    """``values[index]`` along axis 0 for a static NumPy ``index`` of any shape, through
+    :func:`to_edges`, so that its reverse pass is a gather too (no scatter)."""
+    index = np.asarray(index)
+    flat = index.reshape(-1)
+    rows = to_edges(values, jnp.asarray(flat, jnp.int32), jnp.asarray(slot_table(flat, values.shape[0])))
+    return rows.reshape(index.shape + values.shape[1:])
+
+
+def _gather_edges(values, index, slots):
+    return jnp.take(values, index, axis=0, mode="clip")
+
+
+def _sum_slots(edge_values, index, slots):
+    padded = jnp.concatenate([edge_values, jnp.zeros_like(edge_values[:1])], axis=0)
+    picked = jnp.take(padded, slots, axis=0, mode="clip")  # [N, D, ...]
+    if slots.shape[1] > _UNROLLED_SLOTS:
+        return jnp.sum(picked, axis=1)
+    # Added slot by slot in edge order, as a segment sum over sorted indices adds them.
+    total = picked[:, 0]
+    for slot in range(1, slots.shape[1]):
+        total = total + picked[:, slot]
+    return total
+
+
+_UNROLLED_SLOTS = 8  # wider tables (a hub's edges) are one reduction, not a chain of adds
+
+
+def _linear_primitive(name, impl, out_rows):
+    primitive = Primitive(name)
+    primitive.def_impl(impl)
+    primitive.def_abstract_eval(
+        lambda x, index, slots: jax.core.ShapedArray((out_rows(index, slots),) + x.shape[1:], x.dtype)
     )
+    mlir.register_lowering(primitive, mlir.lower_fun(impl, multiple_results=False))
+    return primitive
+
+
+_to_edges_p = _linear_primitive("regionreach_to_edges", _gather_edges, lambda index, slots: index.shape[0])
+_from_edges_p = _linear_primitive("regionreach_from_edges", _sum_slots, lambda index, slots: slots.shape[0])
+_TRANSPOSE = {_to_edges_p: _from_edges_p, _from_edges_p: _to_edges_p}
+
+
+def _linear_jvp(primitive):
+    def jvp(primals, tangents):
+        x, index, slots = primals
+        out = primitive.bind(x, index, slots)
+        if type(tangents[0]) is ad.Zero:
+            return out, ad.Zero(jax.core.get_aval(out).to_tangent_aval())
+        return out, primitive.bind(tangents[0], index, slots)
+
+    return jvp
+
+
+def _linear_transpose(primitive):
+    def transpose(cotangent, x, index, slots):
+        if type(cotangent) is ad.Zero:
+            return ad.Zero(x.aval), None, None
+        return _TRANSPOSE[primitive].bind(cotangent, index, slots), None, None
+
+    return transpose
+
+
+def _linear_batch(primitive, impl):
+    def batch(args, dims):
+        x, index, slots = args
+        x_dim, index_dim, slots_dim = dims
+        if index_dim is not None or slots_dim is not None:  # per-member structure: plain gathers
+            return jax.vmap(impl, in_axes=dims)(x, index, slots), 0
+        # The per-robot axis stays first; the batch axis goes last, as members do.
+        x = jnp.moveaxis(x, x_dim, -1)
+        out = primitive.bind(x, index, slots)
+        return out, out.ndim - 1
+
+    return batch
+
+
+for _primitive, _impl in ((_to_edges_p, _gather_edges), (_from_edges_p, _sum_slots)):
+    ad.primitive_jvps[_primitive] = _linear_jvp(_primitive)
+    ad.primitive_transposes[_primitive] = _linear_transpose(_primitive)
+    batching.primitive_batchers[_primitive] = _linear_batch(_primitive, _impl)
+
+
+def slot_table(index: np.ndarray, num_robots: int) -> np.ndarray:
+    """``[N, D]`` the edges ``e`` with ``index[e] = i`` for each robot ``i``, in edge order,
+    padded with ``E`` (host side; ``D`` the largest count, at least 1)."""
+    index = np.asarray(index, dtype=np.int64)
+    counts = np.bincount(index, minlength=num_robots)
+    table = np.full((num_robots, max(int(counts.max(initial=0)), 1)), index.size, dtype=np.int32)
+    order = np.argsort(index, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    table[index[order], np.arange(index.size) - starts[index[order]]] = order
+    return table
 
 
 # ----------------------------------------------------------------------------- builders
@@ -203,11 +323,14 @@ def make_graph(num_robots: int, edges, pin, *, dtype=None, field: str = "graph")
     order = np.lexsort((senders, receivers))
     float_dtype = np.dtype(dtype or jnp.result_type(float))
     # Converted on the host: a device-side conversion compiles a program per shape.
+    senders, receivers = senders[order], receivers[order]
     return Graph(
-        senders=jnp.asarray(senders[order].astype(np.int32)),
-        receivers=jnp.asarray(receivers[order].astype(np.int32)),
+        senders=jnp.asarray(senders.astype(np.int32)),
+        receivers=jnp.asarray(receivers.astype(np.int32)),
         weights=jnp.asarray(weights[order].astype(float_dtype), dtype=float_dtype),
         pin=jnp.asarray(np.asarray(pin, dtype=float_dtype), dtype=float_dtype),
+        receiver_slots=jnp.asarray(slot_table(receivers, num_robots)),
+        sender_slots=jnp.asarray(slot_table(senders, num_robots)),
     )
 
 

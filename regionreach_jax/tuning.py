@@ -49,6 +49,7 @@ import optax
 
 from . import integrate, regions
 from .controller import Config, Params
+from .graph import take_rows
 from .scenario import MODIFICATION_NUMBERS, Scenario
 from .sweeps import base_scenario, perturbed_initial_conditions, read_toml
 
@@ -205,7 +206,7 @@ def _robot_sum(values, num_batch: int):
 def _pair_distances(x):
     """``[P, *B]`` distances of the pairs ``i < j`` of ``x [N, n, *B]``."""
     i, j = np.triu_indices(x.shape[0], k=1)
-    d2 = jnp.sum((x[i] - x[j]) ** 2, axis=1)
+    d2 = jnp.sum((take_rows(x, i) - take_rows(x, j)) ** 2, axis=1)
     return jnp.sqrt(jnp.maximum(d2, 1e-30))
 
 
