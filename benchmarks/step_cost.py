@@ -2,7 +2,9 @@
 floor the arithmetic sets, for this checkout and (``--baseline DIR``) another, side by side.
 
 On XLA:CPU a compiled loop body runs one instruction (mostly fusions) at a time at a fixed
-cost each, so a small step costs what its instruction count does, not its flops. Rows:
+cost each, so a small step costs what its instruction count does, not its flops, unless
+XLA hoists the whole loop into one kernel (this package's loops, since
+``regionreach_jax.xla_setup``; the baseline's, not). Rows:
 
 * ``rk4`` (members 1): the paper preset over 1 s (1,000 RK4 steps, all before its escape),
   ``integrate.rollout`` without saving rows; µs per accepted step.

@@ -223,7 +223,9 @@ on the 64-member batch of ``benchmarks/gradient_cost.py``: in one process, 1,000
 interleaved rounds, the gradient 1.53x faster (1.42-1.58 per round); in fresh processes,
 10,000 steps, 1.54x (15.3 against 23.7 s) and 515 against 844 MB peak. Not for the forward
 programs: the batched forward moved by 0.94-1.14x (within the noise), single rollouts were
-slower (0.76-0.94x). Results move by round-off (a gradient by 2e-13 relative)."""
+slower (0.76-0.94x). Results move by round-off (a gradient by 2e-13 relative). Since every
+loop compiles as one kernel (:mod:`~regionreach_jax.xla_setup`) it makes no difference
+(6.5-7.4x the forward either way); it stays for a process that turns the hoisting off."""
 
 _POPULATION_STATIC = ("cfg", "settings", "checkpoint_every", "parameters", "block_size", "mesh", "gradient")
 
