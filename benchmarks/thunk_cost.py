@@ -32,12 +32,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import statistics
 import sys
 import time
 
-import jax
+# This benchmark measures the runtime that executes a loop body operation by operation, so it
+# keeps XLA:CPU from hoisting its loops into one kernel (which regionreach_jax asks for).
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+).strip()
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
