@@ -30,13 +30,20 @@ import collections
 import glob
 import gzip
 import json
+import os
 import pathlib
 import re
 import sys
 import tempfile
 import time
 
-import jax
+# The trace attributes time per operation only where XLA:CPU runs a loop body operation by
+# operation, so this profile turns off the loop hoisting that regionreach_jax asks for (with
+# it, a loop is one kernel and one trace event).
+os.environ["XLA_FLAGS"] = (
+    os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
+).strip()
+import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
