@@ -31,6 +31,8 @@ demo: $(STAMP)
 # later that day fast 8.7 min (334 tests), slow 6.7 min (20), 16.4 min in all; then
 # fast 9.4 min (339), slow 6.1 min (20), 15.7 min in all; late that day (the VM slower)
 # fast 10.2 min (341), slow 6.6 min (20), 17.0 min in all.
+# On 2026-12-21, once every time-stepping loop compiles as one XLA:CPU kernel: fast 6.9 min
+# (355 tests), slow 5.0 min (20), 12.0 min for the test command.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
