@@ -30,19 +30,18 @@ import collections
 import glob
 import gzip
 import json
-import os
 import pathlib
 import re
 import sys
 import tempfile
 import time
 
-# The trace attributes time per operation only where XLA:CPU runs a loop body operation by
-# operation, so this profile turns off the loop hoisting that regionreach_jax asks for (with
-# it, a loop is one kernel and one trace event).
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
-).strip()
+# The trace attributes time per operation only where a loop body runs operation by
+# operation (a hoisted loop is one kernel and one trace event).
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from timing import best_time, without_loop_hoisting, write_json  # noqa: E402
+
+without_loop_hoisting()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
@@ -51,9 +50,6 @@ import jax.numpy as jnp  # noqa: E402
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from regionreach_jax import integrate, sweeps  # noqa: E402
-
-sys.path.insert(0, str(ROOT / "benchmarks"))
-from timing import best_time, write_json  # noqa: E402
 
 PARTS = {
     "robots.py": "robot model",

@@ -32,23 +32,20 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import pathlib
 import statistics
 import sys
 import time
 
-# This benchmark measures the runtime that executes a loop body operation by operation, so it
-# keeps XLA:CPU from hoisting its loops into one kernel (which regionreach_jax asks for).
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
-).strip()
+# This benchmark measures the runtime that executes a loop body operation by operation.
+sys.path.insert(0, str(pathlib.Path(__file__).parent))
+from timing import without_loop_hoisting  # noqa: E402
+
+without_loop_hoisting()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
-
-sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from step_cost import loop_body_counts  # noqa: E402
 
 ITERATIONS = 2_000
