@@ -41,7 +41,8 @@ import time
 sys.path.insert(0, str(pathlib.Path(__file__).parent))
 from timing import best_time, without_loop_hoisting, write_json  # noqa: E402
 
-without_loop_hoisting()
+if __name__ == "__main__":  # as a script only: an importer (a test) keeps its own flags
+    without_loop_hoisting()
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)

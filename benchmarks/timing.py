@@ -11,7 +11,9 @@ import time
 def without_loop_hoisting() -> None:
     """Keep XLA:CPU from compiling a loop as one kernel (``regionreach_jax.xla_setup`` asks for
     it), for a benchmark of the runtime that executes a loop body operation by operation.
-    Call it before JAX starts; a threshold of 0 in ``XLA_FLAGS`` is one the package keeps."""
+    Call it before JAX starts, from a script's ``__main__`` only: ``XLA_FLAGS`` is inherited
+    by every process started afterwards (a test importing the benchmark once turned the
+    hoisting off in the sweeps and Dask workers it started, and their tables differed)."""
     option = "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=0"
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {option}".strip()
 
