@@ -815,11 +815,51 @@ def saved_row(cfg: Config, params: Params, carry: Carry) -> dict:
     return _row(cfg, params, carry.clock.t, carry.state, carry.neighbors)
 
 
-def _row(cfg: Config, params: Params, t, state: State, neighbors) -> dict:
+def _row(cfg: Config, params: Params, t, state: State, neighbors, *, tau: bool = True) -> dict:
     row = {name: getattr(state, name) for name in STATE_FIELDS}
     row["t"] = t
-    row["tau"] = closed_loop(cfg)(t, state, params, neighbors)[1].tau
+    if tau:
+        row["tau"] = closed_loop(cfg)(t, state, params, neighbors)[1].tau
     return row
+
+
+# Rows per batch of the taus' pass: at most a member block (32 rows: 4.4 ms for a 30 s run's
+# 3,001, against 8.4 ms for 128 and 15 ms for 1,092), and at most 1 MiB of their states.
+_TAU_BATCH, _TAU_BATCH_BYTES = 32, 2**20
+
+
+def _with_taus(cfg: Config, params: Params, rows: dict) -> dict:
+    """``rows`` (a leading row axis) with each row's ``tau``, in one vectorised pass after the
+    loop instead of a vector-field evaluation inside it per save: an adaptive step passes a
+    save every step or so, and that evaluation was a fifth of a Tsit5 run's time (a 30 s
+    ``paper-stabilized`` run saving every 0.01 s). Batches of rows padded with the last row:
+    one copy of the field in the program."""
+    count = rows["t"].shape[0]
+    row_bytes = sum(rows[name][0].nbytes for name in STATE_FIELDS)
+    per = max(1, min(count, _TAU_BATCH, _TAU_BATCH_BYTES // max(row_bytes, 1)))
+    batches = -(-count // per)
+    field = closed_loop(cfg)
+
+    def padded(a):
+        a = jnp.concatenate([a, jnp.repeat(a[-1:], batches * per - count, axis=0)])
+        return a.reshape((batches, per) + a.shape[1:])
+
+    # Each batch as an ensemble laid out member-minor, the layout the field runs fastest in.
+    members = jax.tree.map(
+        lambda leaf: (
+            leaf if jnp.issubdtype(leaf.dtype, jnp.integer) else jnp.broadcast_to(leaf[..., None], leaf.shape + (per,))
+        ),
+        params,
+    )
+
+    def taus(batch):
+        t, fields = batch
+        state = State(**{name: jnp.moveaxis(value, 0, -1) for name, value in fields.items()})
+        return jnp.moveaxis(field(t, state, members)[1].tau, -1, 0)
+
+    fields = {name: padded(rows[name]) for name in STATE_FIELDS}
+    tau = jax.lax.map(taus, (padded(rows["t"]), fields))
+    return rows | {"tau": tau.reshape((batches * per,) + tau.shape[2:])[:count]}
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -873,6 +913,9 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
     attempt = make_attempt(cfg, dense_output=save)
     tableau = SOLVERS[cfg.integrator]
     size = blocks + spill(cfg)
+    # A row's tau needs the neighbour list of its own step; without one it is computed after
+    # the loop, for every row at once (:func:`_with_taus`).
+    taus_inside = cfg.uses_neighbor_list
 
     def segment(params: Params, carry: Carry):
         first = _earliest_save(cfg, carry)
@@ -898,7 +941,8 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
             def write_saves(rows):
                 def one(j, rows):  # each save time the step passed, on the pair's interpolant
                     t_j, state = _state_at_save(cfg, tableau, j, t0, h, y0, stages)
-                    return write(rows, j - first, _row(cfg, params, t_j, state, c.neighbors))
+                    row = _row(cfg, params, t_j, state, c.neighbors, tau=taus_inside)
+                    return write(rows, j - first, row)
 
                 return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
 
@@ -907,17 +951,19 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
 
         empty = None
         if save:
-            shapes = jax.eval_shape(lambda: saved_row(cfg, params, carry))  # no field evaluation
+            shapes = jax.eval_shape(  # no field evaluation
+                lambda: _row(cfg, params, carry.clock.t, carry.state, carry.neighbors, tau=taus_inside)
+            )
             empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
         carry, rows, _ = jax.lax.while_loop(going, body, (carry, empty, jnp.zeros((), jnp.int32)))
         if not save:
             return carry, None
         filled = jnp.arange(size) < carry.clock.next_save - first
-        last = saved_row(cfg, params, carry)
+        last = _row(cfg, params, carry.clock.t, carry.state, carry.neighbors, tau=taus_inside)
         rows = jax.tree.map(
             lambda buf, v: jnp.where(filled.reshape((size,) + (1,) * v.ndim), buf, v[None]), rows, last
         )
-        return carry, rows
+        return carry, (rows if taus_inside else _with_taus(cfg, params, rows))
 
     return segment
 

@@ -305,14 +305,17 @@ def test_a_float32_run_follows_the_float64_run(paper_short):
         assert gap < 1e-5, (name, gap)
 
 
-def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_short):
+@pytest.mark.parametrize("integrator", ["rk4", "tsit5"])
+def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_short, integrator):
     """``tau`` carried in the rows (no recompute for the figures) equals the control that the
-    vector field gives at each saved state, recomputed afterwards in one batched pass."""
+    vector field gives at each saved state, recomputed afterwards in one batched pass (an
+    adaptive run's rows get theirs after its loop, from the interpolated states)."""
     import dataclasses
 
     from regionreach_jax.simulation import control_inputs
 
-    result = rr.simulate(paper_short)
+    scenario = paper_short if integrator == "rk4" else paper_short.replace(**{"options.integrator": integrator})
+    result = rr.simulate(scenario)
     without = dataclasses.replace(
         result, trajectory={k: v for k, v in result.trajectory.items() if k != "tau"}
     )
