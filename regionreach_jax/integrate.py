@@ -845,12 +845,12 @@ def _with_taus(cfg: Config, params: Params, rows: dict) -> dict:
         return a.reshape((batches, per) + a.shape[1:])
 
     # Each batch as an ensemble laid out member-minor, the layout the field runs fastest in.
-    members = jax.tree.map(
-        lambda leaf: (
-            leaf if jnp.issubdtype(leaf.dtype, jnp.integer) else jnp.broadcast_to(leaf[..., None], leaf.shape + (per,))
-        ),
-        params,
-    )
+    def repeated(leaf):
+        if jnp.issubdtype(leaf.dtype, jnp.integer):  # the graph's structure is shared
+            return leaf
+        return jnp.broadcast_to(leaf[..., None], leaf.shape + (per,))
+
+    members = jax.tree.map(repeated, params)
 
     def taus(batch):
         t, fields = batch

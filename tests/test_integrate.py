@@ -314,7 +314,7 @@ def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_shor
 
     from regionreach_jax.simulation import control_inputs
 
-    scenario = paper_short if integrator == "rk4" else paper_short.replace(**{"options.integrator": integrator})
+    scenario = paper_short.replace(**{"options.integrator": integrator})
     result = rr.simulate(scenario)
     without = dataclasses.replace(
         result, trajectory={k: v for k, v in result.trajectory.items() if k != "tau"}
