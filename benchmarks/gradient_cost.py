@@ -5,11 +5,14 @@ The loss is the tuner's (``regionreach_jax.tuning.make_loss``) on the ``paper-st
 preset, differentiated with respect to its gains (K, Γ, γ, α0, β0, l_1, κ). Each case runs
 in its own process, so its peak resident memory is its own:
 
-    python benchmarks/gradient_cost.py [--steps 1000 30000] [--chunk 200] [--rounds 3]
+    python benchmarks/gradient_cost.py [--steps 1000 30000] [--chunk auto|200] [--rounds 3]
         [--baseline DIR] [--json PATH]
 
-Cases: every step count with checkpointing (nested scan, ``jax.checkpoint`` per chunk of
-``--chunk`` steps) and without (one scan that stores every step's residuals); and a batched
+Cases: every step count with checkpointing (``--chunk``: the tuner's ``checkpoint_every``;
+``auto``, its default, is one plain scan where the residuals fit
+``integrate.STORED_RESIDUAL_BYTES``, as the 30,000-step run's do, else a nested scan with
+``jax.checkpoint`` per chunk of 200 steps; a number forces chunks of that many) and without
+(one scan that stores every step's residuals); and a batched
 row (``--members P`` over ``--batched-steps``): the population engine of
 ``regionreach_jax.population`` (member-minor, ``shard_map`` over the host devices, member
 blocks), its gradient against its own forward pass, both per member. Within a process a
@@ -65,7 +68,7 @@ RANGES = {  # where the batched row's members are drawn (log-uniform), around th
 }
 
 
-def batched_spec(steps: int, members: int, chunk: int, block_size: int | None = None):
+def batched_spec(steps: int, members: int, chunk: int | str, block_size: int | None = None):
     """The batched row's tune spec: ``members`` drawn in :data:`RANGES`, the claims loss
     (``block_size``: the engine's member block; None, the tuner's default)."""
     from regionreach_jax import tuning as tune
@@ -83,7 +86,7 @@ def batched_spec(steps: int, members: int, chunk: int, block_size: int | None = 
     )
 
 
-def run_batched(steps: int, members: int, chunk: int, repeats: int) -> dict:
+def run_batched(steps: int, members: int, chunk: int | str, repeats: int) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -131,7 +134,7 @@ def _forward_and_gradient(forward, gradient, repeats: int) -> dict:
     }
 
 
-def run_case(steps: int, checkpoint: bool, chunk: int, repeats: int) -> dict:
+def run_case(steps: int, checkpoint: bool, chunk: int | str, repeats: int) -> dict:
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -229,7 +232,12 @@ def _line(name: str, row: dict) -> str:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, nargs="+", default=[1000, 30000])
-    parser.add_argument("--chunk", type=int, default=200)
+    parser.add_argument(
+        "--chunk",
+        type=lambda value: value if value == "auto" else int(value),
+        default="auto",
+        help="options.checkpoint_every: 'auto' (the default: one scan where it fits) or steps per chunk",
+    )
     parser.add_argument("--repeats", type=int, default=2, help="timed calls per process (the best counts)")
     parser.add_argument("--rounds", type=int, default=3, help="fresh processes per case and checkout")
     parser.add_argument("--no-plain", action="store_true", help="skip the cases without checkpointing")

@@ -1019,13 +1019,42 @@ def max_attempts(cfg: Config) -> int:
     return cfg.control.max_steps if cfg.adaptive else cfg.num_steps
 
 
+CHECKPOINT_CHUNK = 200
+"""Attempts per ``jax.checkpoint``-ed chunk where a whole run's residuals do not fit."""
+
+STORED_RESIDUAL_BYTES = 256 * 2**20
+"""``checkpoint_every = "auto"``: a run whose reverse-pass residuals are estimated under this
+is one plain scan (no chunk is replayed in the backward pass); others get chunks of
+:data:`CHECKPOINT_CHUNK`. Measured on the 30,000-step ``paper-stabilized`` gradient (144 MB
+of residuals by the estimate): one scan 4.9-5.2x the forward at 592 MB peak, chunks of 200
+6.2-6.7x at 490 MB; chunks of 1,000 to 15,000 (two) gained nothing over 200."""
+
+
+def residual_bytes(cfg: Config, carry: Carry) -> int:
+    """An upper estimate of what a plain scan of :func:`solve` stores for its reverse pass:
+    per attempt, each stage's input state (RK4's hand-written reverse pass keeps those) and
+    the attempt's own state, loss included, times the attempts."""
+    tableau = SOLVERS[cfg.integrator]
+    stages = 4 if tableau is None else len(tableau.c)
+    state_bytes = sum(leaf.size * leaf.dtype.itemsize for leaf in jax.tree.leaves((carry.state, carry.loss)))
+    return max_attempts(cfg) * (stages + 1) * state_bytes
+
+
+def checkpoint_chunk(cfg: Config, carry: Carry, checkpoint_every: int | str | None) -> int | None:
+    """``checkpoint_every`` resolved: ``"auto"`` is ``None`` (one plain scan) where
+    :func:`residual_bytes` fits :data:`STORED_RESIDUAL_BYTES`, else :data:`CHECKPOINT_CHUNK`."""
+    if checkpoint_every != "auto":
+        return checkpoint_every
+    return None if residual_bytes(cfg, carry) <= STORED_RESIDUAL_BYTES else CHECKPOINT_CHUNK
+
+
 def solve(
     cfg: Config,
     params: Params,
     *,
     accumulate: Callable | None = None,
     loss0=None,
-    checkpoint_every: int | None = 200,
+    checkpoint_every: int | str | None = "auto",
     locate_events: bool = False,
     safe_backward: bool = False,
     quadrature: str = "left",
@@ -1038,7 +1067,10 @@ def solve(
     results are meaningless; a batch whose members are all frozen skips every attempt).
 
     ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
-    ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan).
+    ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan;
+    ``"auto"``: a plain scan where its residuals fit, see :func:`checkpoint_chunk`). The
+    estimate counts the members of ``params``: where a caller maps over member blocks, a
+    block's (the population engine differentiates inside each block).
     ``accumulate``/``loss0``: the loss accumulator; ``safe_backward``: the guarded reverse
     pass; ``quadrature``: RK4's rule for the loss (see :func:`make_attempt`).
     """
@@ -1053,6 +1085,7 @@ def solve(
     if frozen is not None:
         carry = freeze(carry, frozen)
     total = max_attempts(cfg)
+    checkpoint_every = checkpoint_chunk(cfg, carry, checkpoint_every)
 
     # Finished runs are skipped a chunk at a time, not per attempt: a cond in every attempt
     # measured 20-50 % of a gradient's time (its residuals and its transpose per step).

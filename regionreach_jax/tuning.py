@@ -283,7 +283,7 @@ def claims_terms(cfg: Config, settings: LossSettings, params: Params, carry: int
 def make_loss(
     cfg: Config,
     settings: LossSettings,
-    checkpoint_every: int | None = 200,
+    checkpoint_every: int | str | None = "auto",
     safe_backward=True,
 ):
     """``loss(params, frozen=None) -> (loss, terms)`` for one run, or ``[*B]`` values for a
@@ -295,7 +295,8 @@ def make_loss(
     ``simulate`` and the sweeps run, with the loss terms as its accumulator; the guards
     (divergence, barrier, freezing) are the core's. RK4 scans ``num_steps`` attempts, the
     adaptive pairs at most ``options.max_steps``. ``checkpoint_every``: attempts per
-    ``jax.checkpoint``-ed chunk (``None``: a plain scan that stores every attempt).
+    ``jax.checkpoint``-ed chunk (``None``: a plain scan that stores every attempt; ``"auto"``:
+    a plain scan where its residuals fit, see :func:`regionreach_jax.integrate.checkpoint_chunk`).
     ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``).
     ``loss.rollout(params)`` returns the rollout's final :class:`~regionreach_jax.integrate.Carry`.
     """
@@ -359,7 +360,7 @@ class TuneSpec:
     schedule: str = "constant"
     clip_norm: float = 1.0
     steps: int = 50
-    checkpoint_every: int = 200
+    checkpoint_every: int | str = "auto"
     confirm_t_final: float | None = None  # rerun the members that meet the claims this long
     perturbations: int = 0
     holdout: int = 0
@@ -477,6 +478,13 @@ def _positive_number(value, key, integer=False, nonnegative=False):
     return int(value) if integer else float(value)
 
 
+def _checkpoint_every(value):
+    """``options.checkpoint_every``: ``"auto"`` or a positive integer."""
+    if isinstance(value, str) and value != "auto":
+        raise ValueError(f"options.checkpoint_every: expected 'auto' or a positive integer, got {value!r}")
+    return value if value == "auto" else _positive_number(value, "options.checkpoint_every", integer=True)
+
+
 def confirm_horizon(value, base: Scenario, key: str) -> float:
     """``value`` as the horizon that confirms a tune's choice: a number past ``base``'s."""
     value = _positive_number(value, key)
@@ -578,9 +586,7 @@ def parse_tune(data: dict, *, source: str = "", base_dir: pathlib.Path | None = 
         schedule=schedule,
         clip_norm=_positive_number(opt.get("clip_norm", 1.0), "optimizer.clip_norm"),
         steps=_positive_number(opt.get("steps", 50), "optimizer.steps", integer=True),
-        checkpoint_every=_positive_number(
-            options.get("checkpoint_every", 200), "options.checkpoint_every", integer=True
-        ),
+        checkpoint_every=_checkpoint_every(options.get("checkpoint_every", "auto")),
         confirm_t_final=confirm,
         perturbations=_positive_number(robust.get("perturbations", 0), "robust.perturbations", True, True),
         holdout=_positive_number(robust.get("holdout", 0), "robust.holdout", True, True),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import in_escape_band
 
-from regionreach_jax import cli
+from regionreach_jax import cli, integrate
 from regionreach_jax import population as pop
 from regionreach_jax import tuning as tune_lib
 
@@ -124,6 +124,21 @@ def test_checkpointed_and_plain_gradients_agree(close_spec):
     assert float(v1) == pytest.approx(float(v2), rel=1e-13)
     for key in g1:
         np.testing.assert_allclose(g1[key], g2[key], rtol=1e-10, atol=1e-14)
+
+
+def test_auto_checkpointing_is_one_plain_scan_only_where_the_residuals_fit(monkeypatch):
+    """``checkpoint_every = "auto"`` (the default): the estimate is the attempts times the
+    stage inputs and the state, per member; over the budget, chunks of CHECKPOINT_CHUNK."""
+    spec = _spec(["gains.K"], checkpoint_every="auto")
+    assert tune_lib.parse_tune({"base": "paper", "parameters": {"gains.K": {}}}).checkpoint_every == "auto"
+    cfg, params = spec.base.config(), spec.base.params(jnp.float64)
+    carry = integrate.init_carry(cfg, params, {"near": jnp.zeros(()), "matching": jnp.zeros(())})
+    state_bytes = 8 * (cfg.num_robots * 15 + 2)  # 15 numbers per two-link robot, two loss integrals
+    assert integrate.residual_bytes(cfg, carry) == cfg.num_steps * 5 * state_bytes
+    assert integrate.checkpoint_chunk(cfg, carry, "auto") is None
+    assert integrate.checkpoint_chunk(cfg, carry, 50) == 50
+    monkeypatch.setattr(integrate, "STORED_RESIDUAL_BYTES", cfg.num_steps * 5 * state_bytes - 1)
+    assert integrate.checkpoint_chunk(cfg, carry, "auto") == integrate.CHECKPOINT_CHUNK
 
 
 @pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
@@ -241,6 +256,8 @@ def test_tune_cli_writes_every_output_and_the_tuned_scenario_reruns(tmp_path):
         ({"options": {"confirm_t_final": -1.0}}, r"options.confirm_t_final: expected a positive number"),
         ({"options": {"confirm_t_final": True}}, r"options.confirm_t_final: expected a positive number"),
         ({"options": {"confirm_t_final": 30.00025}}, r"options.confirm_t_final: t_final: .* whole number"),
+        ({"options": {"checkpoint_every": "fast"}}, r"checkpoint_every: expected 'auto' or a positive"),
+        ({"options": {"checkpoint_every": 0}}, r"options.checkpoint_every: expected a positive integer"),
     ],
 )
 def test_bad_tune_files(change, message):
