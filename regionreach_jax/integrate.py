@@ -811,7 +811,8 @@ def saved_row(cfg: Config, params: Params, carry: Carry) -> dict:
     """One trajectory row: time, every state field, and the control ``tau`` there.
 
     ``tau`` costs one vector-field evaluation per saved row (one in ``save_every`` steps'
-    four or more); carrying it spares the figures a compile and a pass over the rows."""
+    four or more; an adaptive segment evaluates its rows' after its loop, see
+    :func:`_with_taus`); carrying it spares the figures a compile and a pass over the rows."""
     return _row(cfg, params, carry.clock.t, carry.state, carry.neighbors)
 
 
@@ -913,9 +914,8 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
     attempt = make_attempt(cfg, dense_output=save)
     tableau = SOLVERS[cfg.integrator]
     size = blocks + spill(cfg)
-    # A row's tau needs the neighbour list of its own step; without one it is computed after
-    # the loop, for every row at once (:func:`_with_taus`).
-    taus_inside = cfg.uses_neighbor_list
+    # The rows' taus come after the loop, every row at once (:func:`_with_taus`); adaptive runs
+    # are all-pairs (scenario validation), so no row needs its own step's neighbour list.
 
     def segment(params: Params, carry: Carry):
         first = _earliest_save(cfg, carry)
@@ -941,8 +941,7 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
             def write_saves(rows):
                 def one(j, rows):  # each save time the step passed, on the pair's interpolant
                     t_j, state = _state_at_save(cfg, tableau, j, t0, h, y0, stages)
-                    row = _row(cfg, params, t_j, state, c.neighbors, tau=taus_inside)
-                    return write(rows, j - first, row)
+                    return write(rows, j - first, _row(cfg, params, t_j, state, None, tau=False))
 
                 return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
 
@@ -951,19 +950,17 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
 
         empty = None
         if save:
-            shapes = jax.eval_shape(  # no field evaluation
-                lambda: _row(cfg, params, carry.clock.t, carry.state, carry.neighbors, tau=taus_inside)
-            )
+            shapes = jax.eval_shape(lambda: _row(cfg, params, carry.clock.t, carry.state, None, tau=False))
             empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
         carry, rows, _ = jax.lax.while_loop(going, body, (carry, empty, jnp.zeros((), jnp.int32)))
         if not save:
             return carry, None
         filled = jnp.arange(size) < carry.clock.next_save - first
-        last = _row(cfg, params, carry.clock.t, carry.state, carry.neighbors, tau=taus_inside)
+        last = _row(cfg, params, carry.clock.t, carry.state, None, tau=False)
         rows = jax.tree.map(
             lambda buf, v: jnp.where(filled.reshape((size,) + (1,) * v.ndim), buf, v[None]), rows, last
         )
-        return carry, (rows if taus_inside else _with_taus(cfg, params, rows))
+        return carry, _with_taus(cfg, params, rows)
 
     return segment
 
