@@ -1020,11 +1020,11 @@ CHECKPOINT_CHUNK = 200
 """Attempts per ``jax.checkpoint``-ed chunk where a whole run's residuals do not fit."""
 
 STORED_RESIDUAL_BYTES = 256 * 2**20
-"""``checkpoint_every = "auto"``: a run whose reverse-pass residuals are estimated under this
-is one plain scan (no chunk is replayed in the backward pass); others get chunks of
-:data:`CHECKPOINT_CHUNK`. Measured on the 30,000-step ``paper-stabilized`` gradient (144 MB
-of residuals by the estimate): one scan 4.9-5.2x the forward at 592 MB peak, chunks of 200
-6.2-6.7x at 490 MB; chunks of 1,000 to 15,000 (two) gained nothing over 200."""
+"""``checkpoint_every = "auto"``: where a run's reverse-pass residuals are estimated under
+this, its chunks are stored, not ``jax.checkpoint``-ed (the backward pass replays none).
+Measured on the 30,000-step ``paper-stabilized`` gradient (144 MB of residuals by the
+estimate): no replay 4.9-5.2x the forward at 562-592 MB peak, replayed chunks of 200
+5.7-6.8x at 450-490 MB; replayed chunks of 1,000 to 15,000 (two) gained nothing over 200."""
 
 
 def residual_bytes(cfg: Config, carry: Carry) -> int:
@@ -1037,12 +1037,14 @@ def residual_bytes(cfg: Config, carry: Carry) -> int:
     return max_attempts(cfg) * (stages + 1) * state_bytes
 
 
-def checkpoint_chunk(cfg: Config, carry: Carry, checkpoint_every: int | str | None) -> int | None:
-    """``checkpoint_every`` resolved: ``"auto"`` is ``None`` (one plain scan) where
-    :func:`residual_bytes` fits :data:`STORED_RESIDUAL_BYTES`, else :data:`CHECKPOINT_CHUNK`."""
+def checkpoint_chunk(cfg: Config, carry: Carry, checkpoint_every: int | str | None) -> tuple:
+    """``(attempts per chunk or None, replayed)``: ``checkpoint_every`` resolved. ``"auto"``
+    is chunks of :data:`CHECKPOINT_CHUNK`, replayed (``jax.checkpoint``-ed) unless
+    :func:`residual_bytes` fits :data:`STORED_RESIDUAL_BYTES`; a number, replayed chunks of
+    that many; ``None``, one plain scan."""
     if checkpoint_every != "auto":
-        return checkpoint_every
-    return None if residual_bytes(cfg, carry) <= STORED_RESIDUAL_BYTES else CHECKPOINT_CHUNK
+        return checkpoint_every, True
+    return CHECKPOINT_CHUNK, residual_bytes(cfg, carry) > STORED_RESIDUAL_BYTES
 
 
 def solve(
@@ -1065,7 +1067,9 @@ def solve(
 
     ``checkpoint_every``: attempts per ``jax.checkpoint``-ed chunk of a nested scan (memory
     ``O(attempts / checkpoint_every)`` carries plus one chunk; ``None``: a plain scan;
-    ``"auto"``: a plain scan where its residuals fit, see :func:`checkpoint_chunk`). The
+    ``"auto"``: chunks stored instead of replayed where their residuals fit, see
+    :func:`checkpoint_chunk`; a stored chunk is skipped like a replayed one once every run
+    has finished, so a run that stops early costs its steps, not the horizon's). The
     estimate counts the members of ``params``: where a caller maps over member blocks, a
     block's (the population engine differentiates inside each block).
     ``accumulate``/``loss0``: the loss accumulator; ``safe_backward``: the guarded reverse
@@ -1082,7 +1086,7 @@ def solve(
     if frozen is not None:
         carry = freeze(carry, frozen)
     total = max_attempts(cfg)
-    checkpoint_every = checkpoint_chunk(cfg, carry, checkpoint_every)
+    checkpoint_every, replayed = checkpoint_chunk(cfg, carry, checkpoint_every)
 
     # Finished runs are skipped a chunk at a time, not per attempt: a cond in every attempt
     # measured 20-50 % of a gradient's time (its residuals and its transpose per step).
@@ -1101,13 +1105,15 @@ def solve(
     chunks = -(-total // checkpoint_every)
     length = -(-total // chunks)
 
-    @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.save_only_these_names(_CONTROL_NAME))
     def chunk(c, _):
         def run(c):
             return jax.lax.scan(body, c, None, length=length)[0]
 
         return jax.lax.cond(jnp.all(finished(cfg, c)), lambda c: c, run, c), None
 
+    if replayed:
+        policy = jax.checkpoint_policies.save_only_these_names(_CONTROL_NAME)
+        chunk = jax.checkpoint(chunk, policy=policy)
     return jax.lax.scan(chunk, carry, None, length=chunks)[0]
 
 

@@ -115,30 +115,36 @@ def test_eta_and_sigma_gradients_match_central_differences():
         assert float(grads[key]) == pytest.approx(fd, rel=1e-5), key
 
 
-@pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
-def test_checkpointed_and_plain_gradients_agree(close_spec):
+@pytest.mark.slow  # two more gradient compiles (~45 s each on 2 cores)
+def test_checkpointed_stored_and_plain_gradients_agree(close_spec):
+    """Replayed chunks of 10 (close_spec), stored chunks ("auto", the residuals fit) and one
+    plain scan: the same rollout differentiated three ways."""
     plain = _spec(GAINS + MODS, checkpoint_every=10_000)  # >= the horizon: one plain scan
+    stored = _spec(GAINS + MODS, checkpoint_every="auto")
     u0 = _start(close_spec)
     (v1, _), g1 = tune_lib.objective(close_spec, gradient=True)(u0)
-    (v2, _), g2 = tune_lib.objective(plain, gradient=True)(u0)
-    assert float(v1) == pytest.approx(float(v2), rel=1e-13)
-    for key in g1:
-        np.testing.assert_allclose(g1[key], g2[key], rtol=1e-10, atol=1e-14)
+    for other in (plain, stored):
+        (v2, _), g2 = tune_lib.objective(other, gradient=True)(u0)
+        assert float(v1) == pytest.approx(float(v2), rel=1e-13)
+        for key in g1:
+            np.testing.assert_allclose(g1[key], g2[key], rtol=1e-10, atol=1e-14)
 
 
-def test_auto_checkpointing_is_one_plain_scan_only_where_the_residuals_fit(monkeypatch):
-    """``checkpoint_every = "auto"`` (the default): the estimate is the attempts times the
-    stage inputs and the state, per member; over the budget, chunks of CHECKPOINT_CHUNK."""
+def test_auto_checkpointing_stores_its_chunks_only_where_the_residuals_fit(monkeypatch):
+    """``checkpoint_every = "auto"`` (the default): chunks of CHECKPOINT_CHUNK, stored where
+    the estimate (the attempts times the stage inputs and the state, per member) fits the
+    budget, replayed in the backward pass (``jax.checkpoint``) over it."""
     spec = _spec(["gains.K"], checkpoint_every="auto")
     assert tune_lib.parse_tune({"base": "paper", "parameters": {"gains.K": {}}}).checkpoint_every == "auto"
     cfg, params = spec.base.config(), spec.base.params(jnp.float64)
     carry = integrate.init_carry(cfg, params, {"near": jnp.zeros(()), "matching": jnp.zeros(())})
     state_bytes = 8 * (cfg.num_robots * 15 + 2)  # 15 numbers per two-link robot, two loss integrals
     assert integrate.residual_bytes(cfg, carry) == cfg.num_steps * 5 * state_bytes
-    assert integrate.checkpoint_chunk(cfg, carry, "auto") is None
-    assert integrate.checkpoint_chunk(cfg, carry, 50) == 50
+    assert integrate.checkpoint_chunk(cfg, carry, "auto") == (integrate.CHECKPOINT_CHUNK, False)
+    assert integrate.checkpoint_chunk(cfg, carry, 50) == (50, True)
+    assert integrate.checkpoint_chunk(cfg, carry, None) == (None, True)
     monkeypatch.setattr(integrate, "STORED_RESIDUAL_BYTES", cfg.num_steps * 5 * state_bytes - 1)
-    assert integrate.checkpoint_chunk(cfg, carry, "auto") == integrate.CHECKPOINT_CHUNK
+    assert integrate.checkpoint_chunk(cfg, carry, "auto") == (integrate.CHECKPOINT_CHUNK, True)
 
 
 @pytest.mark.slow  # one more gradient compile (~45 s on 2 cores)
