@@ -1023,8 +1023,9 @@ STORED_RESIDUAL_BYTES = 256 * 2**20
 """``checkpoint_every = "auto"``: where a run's reverse-pass residuals are estimated under
 this, its chunks are stored, not ``jax.checkpoint``-ed (the backward pass replays none).
 Measured on the 30,000-step ``paper-stabilized`` gradient (144 MB of residuals by the
-estimate): no replay 4.9-5.2x the forward at 562-592 MB peak, replayed chunks of 200
-5.7-6.8x at 450-490 MB; replayed chunks of 1,000 to 15,000 (two) gained nothing over 200."""
+estimate): stored chunks 5.2-5.6x the forward at 584-597 MB peak, replayed chunks of 200
+6.4-6.8x at 451-453 MB, one plain scan 4.9-5.2x (but it steps a stopped run to the horizon:
+the literal paper's 30 s gradient 0.92 s against 0.087 s stored, 0.038 s replayed)."""
 
 
 def residual_bytes(cfg: Config, carry: Carry) -> int:
