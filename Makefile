@@ -32,7 +32,8 @@ demo: $(STAMP)
 # fast 9.4 min (339), slow 6.1 min (20), 15.7 min in all; late that day (the VM slower)
 # fast 10.2 min (341), slow 6.6 min (20), 17.0 min in all.
 # On 2026-12-21, once every time-stepping loop compiles as one XLA:CPU kernel: fast 6.9 min
-# (355 tests), slow 5.0 min (20), 12.0 min for the test command.
+# (355 tests), slow 5.0 min (20), 12.0 min for the test command; later that day, on clean
+# clones, 359 fast tests 9.3 and 5.5 min, slow 4.9 and 3.2 min: 14.4 and 8.8 min in all.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
