@@ -9,9 +9,9 @@ in its own process, so its peak resident memory is its own:
         [--baseline DIR] [--json PATH]
 
 Cases: every step count with checkpointing (``--chunk``: the tuner's ``checkpoint_every``;
-``auto``, its default, is one plain scan where the residuals fit
-``integrate.STORED_RESIDUAL_BYTES``, as the 30,000-step run's do, else a nested scan with
-``jax.checkpoint`` per chunk of 200 steps; a number forces chunks of that many) and without
+``auto``, its default, is a nested scan of 200-step chunks, stored where the residuals fit
+``integrate.STORED_RESIDUAL_BYTES``, as the 30,000-step run's do, else ``jax.checkpoint``-ed
+and replayed; a number forces replayed chunks of that many) and without
 (one scan that stores every step's residuals); and a batched
 row (``--members P`` over ``--batched-steps``): the population engine of
 ``regionreach_jax.population`` (member-minor, ``shard_map`` over the host devices, member
@@ -236,7 +236,7 @@ def main(argv=None) -> dict:
         "--chunk",
         type=lambda value: value if value == "auto" else int(value),
         default="auto",
-        help="options.checkpoint_every: 'auto' (the default: one scan where it fits) or steps per chunk",
+        help="options.checkpoint_every: 'auto' (default: chunks stored where they fit) or a chunk's steps",
     )
     parser.add_argument("--repeats", type=int, default=2, help="timed calls per process (the best counts)")
     parser.add_argument("--rounds", type=int, default=3, help="fresh processes per case and checkout")

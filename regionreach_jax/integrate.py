@@ -824,43 +824,64 @@ def _row(cfg: Config, params: Params, t, state: State, neighbors, *, tau: bool =
     return row
 
 
-# Rows per batch of the taus' pass: at most a member block (32 rows: 4.4 ms for a 30 s run's
-# 3,001, against 8.4 ms for 128 and 15 ms for 1,092), and at most 1 MiB of their states.
-_TAU_BATCH, _TAU_BATCH_BYTES = 32, 2**20
+def broadcast_members(params: Params, size: int) -> Params:
+    """A single run's ``Params`` repeated into a member-minor ensemble of ``size`` (the
+    graph's integer structure stays shared)."""
+
+    def repeated(leaf):
+        if jnp.issubdtype(leaf.dtype, jnp.integer):
+            return leaf
+        return jnp.broadcast_to(leaf[..., None], leaf.shape + (size,))
+
+    return jax.tree.map(repeated, params)
 
 
-def _with_taus(cfg: Config, params: Params, rows: dict) -> dict:
-    """``rows`` (a leading row axis) with each row's ``tau``, in one vectorised pass after the
-    loop instead of a vector-field evaluation inside it per save: an adaptive step passes a
-    save every step or so, and that evaluation was a fifth of a Tsit5 run's time (a 30 s
-    ``paper-stabilized`` run saving every 0.01 s). Batches of rows padded with the last row:
-    one copy of the field in the program."""
-    count = rows["t"].shape[0]
-    row_bytes = sum(rows[name][0].nbytes for name in STATE_FIELDS)
-    per = max(1, min(count, _TAU_BATCH, _TAU_BATCH_BYTES // max(row_bytes, 1)))
-    batches = -(-count // per)
+# Rows per batch of :func:`controls_along`: at most a member block (32 rows: 4.4 ms for a 30 s
+# run's 3,001, against 8.4 ms for 128, 15 ms for 1,092 and 10.6 ms for one leading-axis
+# ``vmap`` of all rows), and at most 1 MiB of their states.
+_ROW_BATCH, _ROW_BATCH_BYTES = 32, 2**20
+
+
+def controls_along(cfg: Config, params: Params, t, states: State) -> Aux:
+    """The vector field's :class:`Aux` (``tau`` and the rest) at saved states of one run
+    (``t [T]``, ``states`` with a leading row axis), all rows in one pass: batches of rows
+    laid out as a member-minor ensemble, the layout the field runs fastest in, padded with
+    the last row (one copy of the field in the program). With the neighbour list, row by row,
+    each with a fresh list (memory O(N) per row)."""
     field = closed_loop(cfg)
+    if cfg.uses_neighbor_list:
 
-    def padded(a):
+        def one(row):
+            ti, si = row
+            return field(ti, si, params, nbr.build(si.x, interaction_cutoff(params), cfg.capacity))[1]
+
+        return jax.lax.map(one, (t, states))
+    count = t.shape[0]
+    row_bytes = sum(leaf[0].nbytes for leaf in jax.tree.leaves(states))
+    per = max(1, min(count, _ROW_BATCH, _ROW_BATCH_BYTES // max(row_bytes, 1)))
+    batches = -(-count // per)
+    members = broadcast_members(params, per)
+
+    def batched(a):  # [T, ...] -> [batches, per, ...], padded with the last row
         a = jnp.concatenate([a, jnp.repeat(a[-1:], batches * per - count, axis=0)])
         return a.reshape((batches, per) + a.shape[1:])
 
-    # Each batch as an ensemble laid out member-minor, the layout the field runs fastest in.
-    def repeated(leaf):
-        if jnp.issubdtype(leaf.dtype, jnp.integer):  # the graph's structure is shared
-            return leaf
-        return jnp.broadcast_to(leaf[..., None], leaf.shape + (per,))
+    def one(batch):
+        tb, sb = batch
+        aux = field(tb, jax.tree.map(lambda a: jnp.moveaxis(a, 0, -1), sb), members)[1]
+        return jax.tree.map(lambda a: jnp.moveaxis(a, -1, 0), aux)
 
-    members = jax.tree.map(repeated, params)
+    aux = jax.lax.map(one, (batched(t), jax.tree.map(batched, states)))
+    return jax.tree.map(lambda a: a.reshape((batches * per,) + a.shape[2:])[:count], aux)
 
-    def taus(batch):
-        t, fields = batch
-        state = State(**{name: jnp.moveaxis(value, 0, -1) for name, value in fields.items()})
-        return jnp.moveaxis(field(t, state, members)[1].tau, -1, 0)
 
-    fields = {name: padded(rows[name]) for name in STATE_FIELDS}
-    tau = jax.lax.map(taus, (padded(rows["t"]), fields))
-    return rows | {"tau": tau.reshape((batches * per,) + tau.shape[2:])[:count]}
+def _with_taus(cfg: Config, params: Params, rows: dict) -> dict:
+    """``rows`` (a leading row axis) with each row's ``tau``, from :func:`controls_along`
+    after the loop instead of a vector-field evaluation inside it per save: an adaptive step
+    passes a save every step or so, and that evaluation was a fifth of a Tsit5 run's time (a
+    30 s ``paper-stabilized`` run saving every 0.01 s)."""
+    states = State(**{name: rows[name] for name in STATE_FIELDS})
+    return rows | {"tau": controls_along(cfg, params, rows["t"], states).tau}
 
 
 @functools.partial(jax.jit, static_argnames="cfg")
@@ -1017,7 +1038,7 @@ def max_attempts(cfg: Config) -> int:
 
 
 CHECKPOINT_CHUNK = 200
-"""Attempts per ``jax.checkpoint``-ed chunk where a whole run's residuals do not fit."""
+"""Attempts per chunk of ``checkpoint_every = "auto"`` (stored or ``jax.checkpoint``-ed)."""
 
 STORED_RESIDUAL_BYTES = 256 * 2**20
 """``checkpoint_every = "auto"``: where a run's reverse-pass residuals are estimated under

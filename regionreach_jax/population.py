@@ -40,6 +40,7 @@ from . import cmaes, ensemble, metrics, simulation
 from . import members as members_lib
 from . import sweeps as sweep_lib
 from .controller import Config, Params
+from .integrate import broadcast_members
 from .simulation import fig1_claims
 from .tuning import (
     SEARCHES,
@@ -199,18 +200,6 @@ def from_results(spec: TuneSpec, path, top: int, rank_by: str = "claims") -> dic
 
 
 # ----------------------------------------------------------------------------- the engine
-
-
-def broadcast_members(params: Params, size: int) -> Params:
-    """A single run's ``Params`` repeated into a member-minor ensemble of ``size``."""
-    return jax.tree.map(
-        lambda leaf: (
-            leaf
-            if jnp.issubdtype(leaf.dtype, jnp.integer)
-            else jnp.broadcast_to(leaf[..., None], leaf.shape + (size,))
-        ),
-        params,
-    )
 
 
 def _member_spec(leaf):

@@ -21,7 +21,7 @@ import numpy as np
 
 from . import graph as graph_lib
 from . import integrate, metrics, regions
-from .controller import STATE_FIELDS, Config, Params, State, closed_loop
+from .controller import STATE_FIELDS, Config, Params, State
 from .scenario import Scenario, reference_kind
 
 RK4_STOPS = ("diverged", "barrier_crossed")
@@ -490,19 +490,7 @@ __all__ = [
 ]
 
 
-@functools.partial(jax.jit, static_argnames="cfg")
-def _controls_along(params: Params, t, states, *, cfg: Config):
-    field = closed_loop(cfg)
-
-    def controls(ti, si):
-        neighbors = None
-        if cfg.uses_neighbor_list:  # a fresh list per row (memory O(N) per row: lax.map)
-            neighbors = integrate.nbr.build(si.x, integrate.interaction_cutoff(params), cfg.capacity)
-        return field(ti, si, params, neighbors)[1]
-
-    if cfg.uses_neighbor_list:
-        return jax.lax.map(lambda a: controls(*a), (t, states))
-    return jax.vmap(controls)(t, states)
+_controls_along = jax.jit(integrate.controls_along, static_argnums=0)
 
 
 def control_inputs(result: Result) -> np.ndarray:
@@ -514,5 +502,5 @@ def control_inputs(result: Result) -> np.ndarray:
     dtype = traj["x"].dtype
     params = result.scenario.params(dtype)
     states = State(**{k: jnp.asarray(traj[k]) for k in STATE_FIELDS})
-    aux = _controls_along(params, jnp.asarray(traj["t"]), states, cfg=result.config)
+    aux = _controls_along(result.config, params, jnp.asarray(traj["t"]), states)
     return np.asarray(aux.tau)

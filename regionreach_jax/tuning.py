@@ -296,7 +296,8 @@ def make_loss(
     (divergence, barrier, freezing) are the core's. RK4 scans ``num_steps`` attempts, the
     adaptive pairs at most ``options.max_steps``. ``checkpoint_every``: attempts per
     ``jax.checkpoint``-ed chunk (``None``: a plain scan that stores every attempt; ``"auto"``:
-    a plain scan where its residuals fit, see :func:`regionreach_jax.integrate.checkpoint_chunk`).
+    chunks stored, not replayed, where their residuals fit, see
+    :func:`regionreach_jax.integrate.checkpoint_chunk`).
     ``safe_backward=False`` drops the ``custom_vjp`` guard (same values; allows ``jax.jvp``).
     ``loss.rollout(params)`` returns the rollout's final :class:`~regionreach_jax.integrate.Carry`.
     """

@@ -322,6 +322,12 @@ def test_the_saved_controls_are_the_vector_fields_at_the_saved_states(paper_shor
     assert result.trajectory["tau"].shape == result.trajectory["x"].shape
     np.testing.assert_allclose(control_inputs(without), result.trajectory["tau"], rtol=1e-12, atol=1e-12)
     assert np.max(np.abs(result.trajectory["tau"])) > 1.0  # a real signal, not zeros
+    # Both of the above may come from integrate.controls_along: a few rows, one state at a time.
+    traj, params = result.trajectory, scenario.params(jnp.float64)
+    field = jax.jit(lambda t, state: controller.closed_loop(result.config)(t, state, params)[1].tau)
+    for k in (0, len(traj["t"]) // 2, len(traj["t"]) - 1):
+        state = controller.State(**{name: jnp.asarray(traj[name][k]) for name in controller.STATE_FIELDS})
+        np.testing.assert_allclose(field(traj["t"][k], state), traj["tau"][k], rtol=1e-12, atol=1e-12)
 
 
 def test_rk4_stages_written_out_equal_the_stage_loop_to_round_off(paper):
