@@ -598,6 +598,10 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     stops = [k for k, row in enumerate(rows) if row[STATUS_COLUMN] in RK4_STOPS]
     if not stops:
         return rows
+    # Longest first: the queue ends with its slowest member stepping a whole block alone, and
+    # the members RK4 stops earliest take the most adaptive attempts (on the stabilised
+    # sweep's 131 stops, rank correlation -0.72; the slowest stopped at the first event).
+    stops.sort(key=lambda k: _earliest_first(rows[k]["event_time"]))
     recheck_cfg = spec.recheck_scenario().config()
     slots = _recheck_batch(chunk)
     # Padded to whole slot sets: few distinct shapes, few compiles of the member gather.
@@ -614,6 +618,11 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
             rk4["stiffness_hint"] = float(hints[k])
         rows[k] = _member_row(spec, indices[k], m) | rk4 | {"rechecked": True}
     return rows
+
+
+def _earliest_first(event_time) -> float:
+    """A stop's queue key: its time, a stop with none (or NaN) last."""
+    return math.inf if event_time is None or not math.isfinite(event_time) else float(event_time)
 
 
 def _recheck_batch(chunk: int) -> int:

@@ -402,3 +402,27 @@ def test_a_recheck_queue_gives_each_member_its_own_run():
         assert a["steps"] == pytest.approx(b["steps"], rel=0.02)
         for key in ("min_distance", "final_max_velocity_error", "final_max_violation", "max_abs_tau"):
             assert a[key] == pytest.approx(b[key], rel=1e-8, abs=1e-12), key
+
+
+def test_the_recheck_queues_the_earliest_rk4_stops_first(monkeypatch):
+    """A member RK4 stops early tends to take the most adaptive attempts, and a queue ends
+    with its slowest member stepping a block alone: the stops are queued earliest first,
+    while the rows keep the members' order."""
+    queued = []
+
+    def spy(cfg, params, **options):
+        queued.append(np.asarray(params.divergence_threshold)[: options["active"]].tolist())
+        return real(cfg, params, **options)
+
+    real = sw.run_queue
+    monkeypatch.setattr(sw, "run_queue", spy)
+    thresholds = [1e8, 2.05, 2.0005, 2.02]  # RK4: completed, then diverged at 5, 1 and 2 ms
+    rows = sw.sweep(
+        sw.with_recheck(spec(mode="zip", axes={"options.divergence_threshold": {"values": thresholds}})),
+        chunk_size=CHUNK,
+        progress=False,
+    )
+    assert queued == [[2.0005, 2.02, 2.05]]
+    assert [row["member"] for row in rows] == [0, 1, 2, 3]
+    assert [row["rk4_event_time"] for row in rows[1:]] == pytest.approx([0.005, 0.001, 0.002])
+    assert [row["rechecked"] for row in rows] == [False, True, True, True]
