@@ -67,22 +67,33 @@ def _rk4_with_stage_inputs(vector_field, dt, t, y, args):
     stage's input ``y_i`` stacked on a leading axis (what the reverse pass needs; a caller
     that drops them leaves them to dead-code elimination)."""
 
+    def stage(t_i, y_i):
+        k, aux = vector_field(t_i, y_i, args)
+        return k, aux, y_i
+
+    return _rk4_stages(stage, dt, t, y)
+
+
+def _rk4_stages(stage_fn, dt, t, y):
+    """``((y_next, aux), kept)``: RK4's stages as one ``lax.scan``; ``stage_fn(t_i, y_i) ->
+    (k_i, aux_i, keep_i)``, each stage's ``keep_i`` stacked on a leading axis."""
+
     def stage(carry, xs):
         acc, k_prev = carry
         node, weight = xs
         y_stage = jax.tree.map(lambda yi, k: yi + (node * dt) * k, y, k_prev)
-        k, aux = vector_field(t + node * dt, y_stage, args)
+        k, aux, keep = stage_fn(t + node * dt, y_stage)
         acc = jax.tree.map(lambda total, ki: total + weight * ki, acc, k)
-        return (acc, k), (y_stage, aux)
+        return (acc, k), (keep, aux)
 
     # Each stage's input needs only the stage before it (RK4's tableau is diagonal), so
     # the scan carries that rate and the running sum k1 + 2 k2 + 2 k3 + k4, in that order.
     zeros = jax.tree.map(jnp.zeros_like, y)
     dtype = jnp.result_type(jax.tree.leaves(y)[0])
     xs = (jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype))
-    (acc, _), (inputs, aux) = jax.lax.scan(stage, (zeros, zeros), xs)
+    (acc, _), (kept, aux) = jax.lax.scan(stage, (zeros, zeros), xs)
     y_next = jax.tree.map(lambda yi, total: yi + (dt / 6.0) * total, y, acc)
-    return (y_next, jax.tree.map(lambda a: a[0], aux)), inputs
+    return (y_next, jax.tree.map(lambda a: a[0], aux)), kept
 
 
 # ----------------------------------------------------------------------------- reverse passes
@@ -154,14 +165,21 @@ def _differentiable(tree):
     return [leaves[i] for i in where], (lambda values: put(values, leaves)), (lambda grads: put(grads, zeros))
 
 
+def _stage_input_packing(y, t):
+    """``(pack, unpack)`` of one state ``y`` (:func:`_packing` over the members of ``t``),
+    identities where its leaves cannot share one array."""
+    packing = _packing(y, jnp.shape(t))
+    return packing if packing is not None else (lambda tree: tree, lambda tree: tree)
+
+
 def rk4_adjoint(vector_field, dt):
     """:func:`rk4`'s step with its reverse pass written by hand and guarded like
     :func:`nonfinite_safe`.
 
-    The forward pass keeps each stage's input ``y_i`` (four states: the step's only
-    residuals). The reverse pass walks the stages backwards in one ``lax.scan``: with
-    ``ȳ`` the cotangent of ``y_next = y + dt/6 Σ w_i k_i`` and ``ŷ_{i+1}`` that of stage
-    ``i+1``'s input ``y + c_{i+1} dt k_i``, ``k̄_i = (dt/6) w_i ȳ + c_{i+1} dt ŷ_{i+1}``, and
+    The forward pass keeps each stage's input ``y_i`` (four states, packed into one array:
+    the step's only residuals). The reverse pass walks the stages backwards in one
+    ``lax.scan``: with ``ȳ`` the cotangent of ``y_next = y + dt/6 Σ w_i k_i`` and ``ŷ_{i+1}``
+    that of stage ``i+1``'s input ``y + c_{i+1} dt k_i``, ``k̄_i = (dt/6) w_i ȳ + c_{i+1} dt ŷ_{i+1}``, and
     ``ŷ_i, ā_i = vjp(f at (t + c_i dt, y_i))(k̄_i)``; ``ȳ_y = ȳ + Σ ŷ_i``, ``ā = Σ ā_i``.
     Only one stage's linearisation is alive at a time: autodiff of the stage scan stacks
     every stage's intermediates and reads them back (measured: 2.6x the instructions of this
@@ -176,31 +194,40 @@ def rk4_adjoint(vector_field, dt):
         return plain(t, y, args)
 
     def fwd(t, y, args):
-        out, inputs = _rk4_with_stage_inputs(vector_field, dt, t, y, args)
-        return out, (t, args, inputs, finite_members(out, jnp.shape(t)))
+        # One store and one read per stage, not one per state leaf (each an instruction).
+        pack = _stage_input_packing(y, t)[0]
+
+        def stage(t_i, y_i):
+            k, aux = vector_field(t_i, y_i, args)
+            return k, aux, pack(y_i)
+
+        out, kept = _rk4_stages(stage, dt, t, y)
+        return out, (t, args, kept, finite_members(out, jnp.shape(t)))
 
     def bwd(res, cotangent):
-        t, args, inputs, finite = res
+        t, args, kept, finite = res
         y_bar, aux_bar = cotangent
         dtype = jnp.result_type(t)
         # Cotangents for every inexact leaf of args: XLA drops the loop-carried sums of those
         # the loss never reads (checked: restricting them to the tuned gains by symbolic zeros
         # left the compiled reverse pass unchanged).
         leaves, rebuild, args_cotangent = _differentiable(args)
+        unpack = _stage_input_packing(y_bar, t)[1]
 
         def stage(carry, xs):
             y_acc, next_input_bar, leaves_acc = carry
-            y_i, node, weight, next_node, first = xs
+            kept_i, node, weight, next_node, first = xs
             k_bar = jax.tree.map(
                 lambda a, b: ((dt / 6.0) * weight) * a + (next_node * dt) * b, y_bar, next_input_bar
             )
+            y_i = unpack(kept_i)
             _, pull = jax.vjp(lambda yy, ll: vector_field(t + node * dt, yy, rebuild(ll)), y_i, leaves)
             input_bar, leaves_bar = pull((k_bar, jax.tree.map(lambda a: first * a, aux_bar)))
             add = functools.partial(jax.tree.map, jnp.add)
             return (add(y_acc, input_bar), input_bar, add(leaves_acc, leaves_bar)), None
 
         xs = (
-            inputs,
+            kept,
             jnp.asarray(nodes, dtype),
             jnp.asarray(weights, dtype),
             jnp.asarray(np.append(nodes[1:], 0.0), dtype),  # c_{i+1}; none after the last stage
