@@ -587,9 +587,11 @@ def make_attempt(
         new, error, next_stage, aux, stages = step(t, y, h, args, carry.first_stage)
         new, new_loss = split(new)
         if left_point:  # aux is the first stage's, at (t, state)
-            new_loss = jax.tree.map(
-                lambda total, rate: total + h * rate, carry.loss, accumulate(t, state, aux, params)
-            )
+            # Rematerialised: reverse mode keeps the rates' inputs (three arrays a step), not
+            # their intermediates (pair distances and the rest: the stored chunk's forward
+            # loop 219 -> 189 instructions, the reverse 155 -> 160).
+            rates = jax.checkpoint(accumulate)(t, state, aux, params)
+            new_loss = jax.tree.map(lambda total, rate: total + h * rate, carry.loss, rates)
         if tableau is None:
             passed = jnp.ones_like(active)
         else:
