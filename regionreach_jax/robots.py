@@ -69,8 +69,66 @@ class RobotModel(NamedTuple):
     dim: int = 2
 
 
+# Cody-Waite pieces of pi/2 and the minimax polynomials of sin and cos on [-pi/4, pi/4]
+# (fdlibm's __kernel_sin / __kernel_cos coefficients).
+_PIO2 = (1.57079632673412561417e00, 6.07710050630396597660e-11, 2.02226624879595063154e-21)
+_SIN = (
+    -1.66666666666666324348e-01,
+    8.33333333332248946124e-03,
+    -1.98412698298579493134e-04,
+    2.75573137070700676789e-06,
+    -2.50507602534068634195e-08,
+    1.58969099521155010221e-10,
+)
+_COS = (
+    4.16666666666666019037e-02,
+    -1.38888888888741095749e-03,
+    2.48015872894767294178e-05,
+    -2.75573143513906633035e-07,
+    2.08757232129817482790e-09,
+    -1.13596475577881948265e-11,
+)
+
+
+def _horner(coefficients, z):
+    total = coefficients[-1]
+    for c in coefficients[-2::-1]:
+        total = c + z * total
+    return total
+
+
+@jax.custom_jvp
+def cos_sin(angle):
+    """``(cos, sin)`` of ``angle`` from elementwise arithmetic (within 2.3e-16 of libm's for
+    ``|angle| < 1e5``; NaN stays NaN; float32 keeps ``jnp.cos``/``jnp.sin``): XLA:CPU calls
+    libm's scalar sin and cos once per entry, which cannot be vectorised over an
+    ensemble's members (17 % of a 32-member block's step, measured)."""
+    if jnp.result_type(angle) != jnp.float64:  # the splitting of pi/2 assumes float64
+        return jnp.cos(angle), jnp.sin(angle)
+    quadrant = jnp.round(angle * (2.0 / np.pi))
+    r = angle - quadrant * _PIO2[0]
+    r = r - quadrant * _PIO2[1]
+    r = r - quadrant * _PIO2[2]
+    z = r * r
+    sin_r = r + r * z * _horner(_SIN, z)
+    cos_r = 1.0 - 0.5 * z + z * z * _horner(_COS, z)
+    k = jnp.mod(quadrant, 4.0)
+    cos = jnp.where(k == 0, cos_r, jnp.where(k == 1, -sin_r, jnp.where(k == 2, -cos_r, sin_r)))
+    sin = jnp.where(k == 0, sin_r, jnp.where(k == 1, cos_r, jnp.where(k == 2, -sin_r, -cos_r)))
+    return cos, sin
+
+
+@cos_sin.defjvp
+def _cos_sin_jvp(primals, tangents):
+    # From the values themselves: the polynomials' own derivatives would be more operations
+    # in every reverse pass for the same numbers.
+    (angle,), (dangle,) = primals, tangents
+    cos, sin = cos_sin(angle)
+    return (cos, sin), (-sin * dangle, cos * dangle)
+
+
 def _two_link_geometry(q):
-    return jnp.cos(q[1]), jnp.sin(q[1])
+    return cos_sin(q[1])
 
 
 def _two_link_mass(geometry, theta):

@@ -1,5 +1,7 @@
 """Robot models: the autodiff regressor against a hand-derived one, and M's properties."""
 
+import math
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,7 +26,7 @@ y_transpose = jax.jit(
     )[0]
 )
 shared_geometry = jax.jit(lambda x: robots.geometry(TWO_LINK, x))
-plain_trig = jax.jit(lambda angle: (jnp.cos(angle), jnp.sin(angle)))
+model_trig = jax.jit(robots.cos_sin)
 acceleration = jax.jit(
     lambda th, x, v, tau: robots.acceleration(TWO_LINK, th[None], x[None], v[None], tau[None])[0]
 )
@@ -91,11 +93,33 @@ normal = st.floats(-5, 5, allow_nan=False, allow_subnormal=False)
 @settings(max_examples=30, deadline=None)
 @given(st.tuples(normal, normal).map(lambda t: jnp.array(t, dtype=jnp.float64)))
 def test_shared_geometry_is_exactly_the_model_features(x):
-    # Against XLA's own cos/sin: the division that keeps the features in a kernel of their own
-    # must not change a bit. (XLA:CPU multiplications and divisions flush subnormals, so a
-    # subnormal sin reads as 0 in every use either way.)
+    # Against the model's own cos/sin: the division that keeps the features in a kernel of
+    # their own must not change a bit. (XLA:CPU multiplications and divisions flush
+    # subnormals, so a subnormal sin reads as 0 in every use either way.)
     cos, sin = shared_geometry(x[None])
-    assert float(cos[0]) == float(plain_trig(x[1])[0]) and float(sin[0]) == float(plain_trig(x[1])[1])
+    assert float(cos[0]) == float(model_trig(x[1])[0]) and float(sin[0]) == float(model_trig(x[1])[1])
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.floats(-1e5, 1e5, allow_nan=False))
+def test_elementwise_cos_sin_is_libms_to_an_ulp(angle):
+    """``robots.cos_sin`` (polynomials that vectorise over members) against libm: within the
+    spacing of doubles at 1, everywhere on the range a run's angles can reach."""
+    cos, sin = model_trig(jnp.float64(angle))
+    assert abs(float(cos) - math.cos(angle)) <= 2.3e-16
+    assert abs(float(sin) - math.sin(angle)) <= 2.3e-16
+
+
+def test_elementwise_cos_sin_on_a_grid_and_off_the_finite_numbers():
+    angles = np.concatenate([np.linspace(-20.0, 20.0, 100_001), np.pi / 4 * np.arange(-16, 17)])
+    cos, sin = model_trig(jnp.asarray(angles))
+    np.testing.assert_allclose(cos, np.cos(angles), rtol=0, atol=2.3e-16)
+    np.testing.assert_allclose(sin, np.sin(angles), rtol=0, atol=2.3e-16)
+    assert np.all(np.isnan(model_trig(jnp.array([np.nan, np.inf, -np.inf]))))
+    # float32 keeps XLA's cos and sin (the splitting of pi/2 is float64's).
+    cos32, sin32 = model_trig(jnp.asarray(angles, jnp.float32))
+    assert cos32.dtype == jnp.float32
+    np.testing.assert_array_equal(cos32, jnp.cos(jnp.asarray(angles, jnp.float32)))
 
 
 def test_geometry_of_a_non_finite_state_is_nan():
