@@ -818,12 +818,13 @@ def saved_row(cfg: Config, params: Params, carry: Carry) -> dict:
     return _row(cfg, params, carry.clock.t, carry.state, carry.neighbors)
 
 
-def _row(cfg: Config, params: Params, t, state: State, neighbors, *, tau: bool = True) -> dict:
-    row = {name: getattr(state, name) for name in STATE_FIELDS}
-    row["t"] = t
-    if tau:
-        row["tau"] = closed_loop(cfg)(t, state, params, neighbors)[1].tau
-    return row
+def _state_row(t, state: State) -> dict:
+    """A row's time and state fields (its ``tau`` comes apart)."""
+    return {name: getattr(state, name) for name in STATE_FIELDS} | {"t": t}
+
+
+def _row(cfg: Config, params: Params, t, state: State, neighbors) -> dict:
+    return _state_row(t, state) | {"tau": closed_loop(cfg)(t, state, params, neighbors)[1].tau}
 
 
 def broadcast_members(params: Params, size: int) -> Params:
@@ -964,7 +965,7 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
             def write_saves(rows):
                 def one(j, rows):  # each save time the step passed, on the pair's interpolant
                     t_j, state = _state_at_save(cfg, tableau, j, t0, h, y0, stages)
-                    return write(rows, j - first, _row(cfg, params, t_j, state, None, tau=False))
+                    return write(rows, j - first, _state_row(t_j, state))
 
                 return jax.lax.fori_loop(before, jnp.minimum(c.clock.next_save, first + size), one, rows)
 
@@ -973,13 +974,13 @@ def _adaptive_segment(cfg: Config, blocks: int, *, save: bool, attempt_cap: int 
 
         empty = None
         if save:
-            shapes = jax.eval_shape(lambda: _row(cfg, params, carry.clock.t, carry.state, None, tau=False))
+            shapes = jax.eval_shape(lambda: _state_row(carry.clock.t, carry.state))
             empty = jax.tree.map(lambda v: jnp.zeros((size,) + v.shape, v.dtype), shapes)
         carry, rows, _ = jax.lax.while_loop(going, body, (carry, empty, jnp.zeros((), jnp.int32)))
         if not save:
             return carry, None
         filled = jnp.arange(size) < carry.clock.next_save - first
-        last = _row(cfg, params, carry.clock.t, carry.state, None, tau=False)
+        last = _state_row(carry.clock.t, carry.state)
         rows = jax.tree.map(
             lambda buf, v: jnp.where(filled.reshape((size,) + (1,) * v.ndim), buf, v[None]), rows, last
         )

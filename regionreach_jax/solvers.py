@@ -53,7 +53,7 @@ def rk4(vector_field, dt, *, unrolled: bool = False):
         return y_next, aux
 
     def step(t, y, args):
-        return _rk4_with_stage_inputs(vector_field, dt, t, y, args)[0]  # (the inputs are dropped)
+        return _rk4_stages(lambda t_i, y_i: (*vector_field(t_i, y_i, args), None), dt, t, y)[0]
 
     return written_out if unrolled else step
 
@@ -62,21 +62,10 @@ _RK4_NODES = (0.0, 0.5, 0.5, 1.0)  # stage i is at t + c_i dt, from y + c_i dt k
 _RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
 
 
-def _rk4_with_stage_inputs(vector_field, dt, t, y, args):
-    """``((y_next, aux), inputs)``: one RK4 step as a ``lax.scan`` over its stages, and each
-    stage's input ``y_i`` stacked on a leading axis (what the reverse pass needs; a caller
-    that drops them leaves them to dead-code elimination)."""
-
-    def stage(t_i, y_i):
-        k, aux = vector_field(t_i, y_i, args)
-        return k, aux, y_i
-
-    return _rk4_stages(stage, dt, t, y)
-
-
 def _rk4_stages(stage_fn, dt, t, y):
     """``((y_next, aux), kept)``: RK4's stages as one ``lax.scan``; ``stage_fn(t_i, y_i) ->
-    (k_i, aux_i, keep_i)``, each stage's ``keep_i`` stacked on a leading axis."""
+    (k_i, aux_i, keep_i)``, each stage's ``keep_i`` (what a reverse pass needs, or ``None``)
+    stacked on a leading axis."""
 
     def stage(carry, xs):
         acc, k_prev = carry
@@ -165,13 +154,6 @@ def _differentiable(tree):
     return [leaves[i] for i in where], (lambda values: put(values, leaves)), (lambda grads: put(grads, zeros))
 
 
-def _stage_input_packing(y, t):
-    """``(pack, unpack)`` of one state ``y`` (:func:`_packing` over the members of ``t``),
-    identities where its leaves cannot share one array."""
-    packing = _packing(y, jnp.shape(t))
-    return packing if packing is not None else (lambda tree: tree, lambda tree: tree)
-
-
 def rk4_adjoint(vector_field, dt):
     """:func:`rk4`'s step with its reverse pass written by hand and guarded like
     :func:`nonfinite_safe`.
@@ -195,7 +177,7 @@ def rk4_adjoint(vector_field, dt):
 
     def fwd(t, y, args):
         # One store and one read per stage, not one per state leaf (each an instruction).
-        pack = _stage_input_packing(y, t)[0]
+        pack = _packing_or_identity(y, jnp.shape(t))[0]
 
         def stage(t_i, y_i):
             k, aux = vector_field(t_i, y_i, args)
@@ -212,7 +194,7 @@ def rk4_adjoint(vector_field, dt):
         # the loss never reads (checked: restricting them to the tuned gains by symbolic zeros
         # left the compiled reverse pass unchanged).
         leaves, rebuild, args_cotangent = _differentiable(args)
-        unpack = _stage_input_packing(y_bar, t)[1]
+        unpack = _packing_or_identity(y_bar, jnp.shape(t))[1]
 
         def stage(carry, xs):
             y_acc, next_input_bar, leaves_acc = carry
@@ -276,6 +258,15 @@ def _packing(tree, batch: tuple):
     return pack, unpack
 
 
+def _packing_or_identity(tree, batch: tuple):
+    """:func:`_packing`'s ``(pack, unpack)``, or identities where the leaves cannot share one
+    array (several dtypes or batch shapes: one array per leaf)."""
+    packing = _packing(tree, batch)
+    if packing is None:
+        return (lambda tree, lead=(): tree), (lambda tree, lead=(): tree)
+    return packing
+
+
 def _empty_stages(y, count):
     """Every leaf of ``y`` with a leading stage axis of ``count`` zeros."""
     return jax.tree.map(lambda leaf: jnp.zeros((count,) + jnp.shape(leaf), jnp.result_type(leaf)), y)
@@ -307,11 +298,7 @@ def _stages(vector_field, t, y, h, args, nodes, rows, ks, *, first):
         a[i, : len(row)] = row
     nodes, a = np.asarray(nodes)[first:], a[first:]
     index = np.arange(first, first + len(nodes))
-    packing = _packing(y, jnp.shape(h))
-    if packing is None:  # leaves of several dtypes or batch shapes: one array per leaf
-        pack = unpack = lambda tree, lead=(): tree  # noqa: E731
-    else:
-        pack, unpack = packing
+    pack, unpack = _packing_or_identity(y, jnp.shape(h))
     y_flat = pack(y)
 
     def combine(row, ks):  # y + h Σ_j row_j k_j
