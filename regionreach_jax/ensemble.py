@@ -138,13 +138,14 @@ def _ensemble_segment(
 
 
 def _pad_members(params: Params, total: int) -> Params:
-    """Repeat the last member up to ``total`` members (padding is sliced off the results)."""
+    """Repeat the last member up to ``total`` members (padding is sliced off the results), on
+    the host (as :func:`_on_mesh` places them)."""
 
     def pad(leaf):
         if not _is_member_leaf(leaf) or leaf.shape[-1] == total:
             return leaf
-        extra = jnp.repeat(leaf[..., -1:], total - leaf.shape[-1], axis=-1)
-        return jnp.concatenate([leaf, extra], axis=-1)
+        leaf = np.asarray(leaf)
+        return np.concatenate([leaf, np.repeat(leaf[..., -1:], total - leaf.shape[-1], axis=-1)], axis=-1)
 
     return jax.tree.map(pad, params)
 
@@ -183,7 +184,7 @@ def run_members(
     batch = jax.tree.leaves(params)[-1].shape[-1]
     mesh, size, block = _member_layout(batch, block_size)
     params = _on_mesh(_pad_members(params, size), mesh)
-    carry = _started(cfg, params, jnp.arange(size) >= (batch if active is None else active), mesh)
+    carry = _started(cfg, params, np.arange(size) >= (batch if active is None else active), mesh)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     for _ in range(-(-total // blocks)):
@@ -227,9 +228,13 @@ def _member_layout(batch: int, block_size: int | None = None, queue: bool = Fals
 
 
 def _on_mesh(params: Params, mesh) -> Params:
-    return jax.tree.map(
-        lambda leaf: jax.device_put(leaf, jax.sharding.NamedSharding(mesh, _member_spec(leaf, False))), params
-    )
+    """``params`` split over ``mesh`` from host copies: placing a device array compiled a
+    slicing program per leaf shape (9 compiles, 0.55 s of a 512-member sweep's setup)."""
+
+    def place(leaf):
+        return jax.device_put(np.asarray(leaf), jax.sharding.NamedSharding(mesh, _member_spec(leaf, False)))
+
+    return jax.tree.map(place, params)
 
 
 def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
