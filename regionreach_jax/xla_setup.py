@@ -9,12 +9,20 @@ by default) and the loop holds no scatter (hence the graph's gather-only sums,
 that its loops qualify (measured, float64: one RK4 step of the paper scenario 2.5-3x faster,
 the B = 1024 ensemble 2.6x; ``benchmarks/step_cost.py``).
 
-The option lives in ``XLA_FLAGS`` (``--xla_backend_extra_options``), read once, when JAX
-starts its CPU backend: importing :mod:`regionreach_jax` before running any JAX computation
-sets it. A threshold already in ``XLA_FLAGS`` is kept as it is (``...=0`` turns hoisting
-off), and other backend options there are kept beside it. The option is process-wide: other
-JAX code in the process gets it too (its effect there is the same kind: fewer, larger
-kernels for small loops).
+A second option keeps XLA:CPU from handing reductions to YNNPACK (a library fusion, new in
+jaxlib 0.10): such a fusion is a library call, and a loop holding one is not hoisted. The
+adaptive pairs' stage sums (``Σ_j a_ij k_j``) of a block of 8 or more members were such
+reductions, so the recheck's member blocks of 16 ran thunk by thunk (measured, float64, 32
+members of ``sweeps/stabilized_random.toml`` under tsit5: 14.2 µs per member-attempt in
+blocks of 16, 5.6 µs with the option). The flag is set only for the jaxlib versions in
+:data:`YNN_JAXLIB`, since XLA aborts on a flag it does not know.
+
+The options live in ``XLA_FLAGS``, read once, when JAX starts its CPU backend: importing
+:mod:`regionreach_jax` before running any JAX computation sets them. A threshold or a YNN
+fusion list already in ``XLA_FLAGS`` is kept as it is (``...=0`` turns hoisting off), and
+other options there are kept beside them. The options are process-wide: other JAX code in
+the process gets them too (their effect there is the same kind: fewer, larger kernels for
+small loops, and reductions compiled by XLA rather than YNNPACK).
 """
 
 from __future__ import annotations
@@ -28,6 +36,12 @@ LOOP_BYTE_THRESHOLD = 1_000_000_000
 any loop here, so every loop qualifies (a B = 1024 ensemble block included, measured faster)."""
 
 _EXTRA = "--xla_backend_extra_options="
+
+YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type"
+YNN_VALUE = "-LIBRARY_FUSION_TYPE_REDUCE"
+"""Reductions removed from XLA:CPU's YNNPACK fusions (the other fusion types kept)."""
+YNN_JAXLIB = ((0, 10), (0, 11))
+"""``[first, past)`` (major, minor) jaxlib versions known to have :data:`YNN_FLAG`."""
 
 
 def with_loop_hoisting(flags: str) -> str:
@@ -43,6 +57,26 @@ def with_loop_hoisting(flags: str) -> str:
     return " ".join([*words, _EXTRA + option])
 
 
+def with_reductions_outside_ynn(flags: str, jaxlib_version: tuple[int, int] | None) -> str:
+    """``flags`` with :data:`YNN_FLAG` set to :data:`YNN_VALUE` where ``jaxlib_version`` is in
+    :data:`YNN_JAXLIB`, unless ``flags`` already sets it."""
+    first, past = YNN_JAXLIB
+    if YNN_FLAG in flags or jaxlib_version is None or not first <= jaxlib_version < past:
+        return flags
+    return " ".join([*flags.split(), f"{YNN_FLAG}={YNN_VALUE}"])
+
+
+def jaxlib_version() -> tuple[int, int] | None:
+    """The installed jaxlib's (major, minor), from its package metadata (no import)."""
+    from importlib import metadata
+
+    try:
+        major, minor = metadata.version("jaxlib").split(".")[:2]
+        return int(major), int(minor)
+    except (metadata.PackageNotFoundError, ValueError):
+        return None
+
+
 def _backend_started() -> bool:
     try:
         from jax._src import xla_bridge
@@ -53,12 +87,13 @@ def _backend_started() -> bool:
 
 
 def enable_loop_hoisting() -> None:
-    """Set the option in ``os.environ["XLA_FLAGS"]``; warn if JAX's backend already started."""
+    """Set the options in ``os.environ["XLA_FLAGS"]``; warn if JAX's backend already started."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if THRESHOLD_OPTION in flags:
+    wanted = with_reductions_outside_ynn(with_loop_hoisting(flags), jaxlib_version())
+    if wanted == flags:
         return
-    os.environ["XLA_FLAGS"] = with_loop_hoisting(flags)
-    if _backend_started():
+    os.environ["XLA_FLAGS"] = wanted
+    if _backend_started() and THRESHOLD_OPTION not in flags:
         warnings.warn(
             "regionreach_jax was imported after JAX started its backend, so XLA:CPU compiles its "
             "time-stepping loops operation by operation (about 2.5x slower on a CPU). Import "

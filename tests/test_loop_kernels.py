@@ -118,6 +118,20 @@ def test_with_loop_hoisting_keeps_the_users_flags():
     assert xla_setup.THRESHOLD_OPTION in os.environ["XLA_FLAGS"]  # this process: set on import
 
 
+def test_reductions_leave_ynnpack_only_where_jaxlib_knows_the_flag():
+    first, past = xla_setup.YNN_JAXLIB
+    option = f"{xla_setup.YNN_FLAG}={xla_setup.YNN_VALUE}"
+    devices = "--xla_force_host_platform_device_count=2"
+    assert xla_setup.with_reductions_outside_ynn(devices, first) == f"{devices} {option}"
+    assert xla_setup.with_reductions_outside_ynn("", first) == option
+    for unknown in (None, (first[0], first[1] - 1), past, (past[0] + 1, 0)):
+        assert xla_setup.with_reductions_outside_ynn(devices, unknown) == devices  # XLA aborts on it
+    mine = f"{xla_setup.YNN_FLAG}=+LIBRARY_FUSION_TYPE_REDUCE"
+    assert xla_setup.with_reductions_outside_ynn(mine, first) == mine  # a user's own list is kept
+    if first <= xla_setup.jaxlib_version() < past:
+        assert option in os.environ["XLA_FLAGS"]  # this process: set on import
+
+
 def test_importing_after_jax_started_warns():
     code = "import jax; jax.numpy.zeros(1).block_until_ready(); import regionreach_jax"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
@@ -161,4 +175,22 @@ def test_rollout_and_tuning_gradient_are_scatter_free_and_hoisted(paper_short):
     assert "scatter(" not in gradient and "xla_cpu_small_call" in gradient
     # Every loop of the gradient sits inside a hoisted call: none runs thunk by thunk.
     entry = gradient[gradient.index("ENTRY") :]
+    assert " while(" not in entry.split("\n}\n")[0]
+
+
+@pytest.mark.skipif(
+    not xla_setup.YNN_JAXLIB[0] <= (xla_setup.jaxlib_version() or (0, 0)) < xla_setup.YNN_JAXLIB[1],
+    reason="this jaxlib is not known to have the YNN fusion flag",
+)
+def test_an_adaptive_member_block_is_hoisted_without_library_fusions(paper_short):
+    """Tsit5's stage sums over a block of 16 members: reductions that jaxlib 0.10 hands to
+    YNNPACK unless told not to, and a loop holding such a library call is not hoisted."""
+    from regionreach_jax import ensemble
+
+    scenario, _, params = paper_short
+    cfg = scenario.replace(**{"options.integrator": "tsit5"}).config()
+    block = ensemble.stack_members([params] * 16)
+    hlo = jax.jit(lambda p: integrate.rollout(cfg, p, save=False)[0]).lower(block).compile().as_text()
+    assert "__ynn_fusion" not in hlo and "xla_cpu_small_call" in hlo
+    entry = hlo[hlo.index("ENTRY") :]
     assert " while(" not in entry.split("\n}\n")[0]
