@@ -34,7 +34,8 @@ demo: $(STAMP)
 # On 2026-12-21, once every time-stepping loop compiles as one XLA:CPU kernel: fast 6.9 min
 # (355 tests), slow 5.0 min (20), 12.0 min for the test command; later that day, on clean
 # clones, 359 fast tests 9.3 and 5.5 min, slow 4.9 and 3.2 min: 14.4 and 8.8 min in all;
-# that evening 362 fast 7.2 min, slow 4.1 min, 11.4 min for the test command.
+# that evening 362 fast 7.2 min, slow 4.1 min, 11.4 min for the test command; late that
+# night 364 fast 7.1 min, slow 4.3 min, 11.6 min with the venv.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
