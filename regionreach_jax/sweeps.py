@@ -57,7 +57,7 @@ from .chunks import (
     write_table,
 )
 from .controller import Params
-from .ensemble import member_block, metric_rows, run_members, run_queue, stack_members
+from .ensemble import metric_rows, queue_block, run_members, run_queue, stack_members
 from .executors import slurm_process
 from .scenario import PRESETS, Scenario, load_scenario, preset
 
@@ -626,10 +626,10 @@ def _earliest_first(event_time) -> float:
 
 
 def _recheck_batch(chunk: int) -> int:
-    """Member slots of the recheck's queue: a whole number of member blocks on every device
-    (one compile for every recheck of a sweep), at most the chunk size."""
+    """Member slots of the recheck's queue: one queue block on every device (one compile for
+    every recheck of a sweep), at most the chunk size."""
     devices = len(jax.local_devices())
-    return min(chunk, devices * member_block(-(-chunk // devices)))
+    return min(chunk, devices * queue_block(-(-chunk // devices)))
 
 
 def recheck_summary(rows: list[dict]) -> dict:
