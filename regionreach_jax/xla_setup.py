@@ -57,11 +57,16 @@ def with_loop_hoisting(flags: str) -> str:
     return " ".join([*words, _EXTRA + option])
 
 
-def with_reductions_outside_ynn(flags: str, jaxlib_version: tuple[int, int] | None) -> str:
-    """``flags`` with :data:`YNN_FLAG` set to :data:`YNN_VALUE` where ``jaxlib_version`` is in
-    :data:`YNN_JAXLIB`, unless ``flags`` already sets it."""
+def knows_ynn_flag(jaxlib_version: tuple[int, int] | None) -> bool:
+    """Whether a jaxlib of this (major, minor) is known to have :data:`YNN_FLAG`."""
     first, past = YNN_JAXLIB
-    if YNN_FLAG in flags or jaxlib_version is None or not first <= jaxlib_version < past:
+    return jaxlib_version is not None and first <= jaxlib_version < past
+
+
+def with_reductions_outside_ynn(flags: str, jaxlib_version: tuple[int, int] | None) -> str:
+    """``flags`` with :data:`YNN_FLAG` set to :data:`YNN_VALUE` where :func:`knows_ynn_flag`,
+    unless ``flags`` already sets it."""
+    if YNN_FLAG in flags or not knows_ynn_flag(jaxlib_version):
         return flags
     return " ".join([*flags.split(), f"{YNN_FLAG}={YNN_VALUE}"])
 

@@ -128,7 +128,7 @@ def test_reductions_leave_ynnpack_only_where_jaxlib_knows_the_flag():
         assert xla_setup.with_reductions_outside_ynn(devices, unknown) == devices  # XLA aborts on it
     mine = f"{xla_setup.YNN_FLAG}=+LIBRARY_FUSION_TYPE_REDUCE"
     assert xla_setup.with_reductions_outside_ynn(mine, first) == mine  # a user's own list is kept
-    if first <= xla_setup.jaxlib_version() < past:
+    if xla_setup.knows_ynn_flag(xla_setup.jaxlib_version()):
         assert option in os.environ["XLA_FLAGS"]  # this process: set on import
 
 
@@ -145,6 +145,13 @@ def test_importing_after_jax_started_warns():
         check=True,
     )
     assert "RuntimeWarning" not in done.stderr
+
+
+def _every_loop_hoisted(hlo: str) -> bool:
+    """Every loop of the optimised module sits inside a hoisted call: the entry computation
+    holds no ``while``, so none runs thunk by thunk."""
+    entry = hlo[hlo.index("ENTRY") :].split("\n}\n")[0]
+    return "xla_cpu_small_call" in hlo and " while(" not in entry
 
 
 @pytest.fixture(scope="module")
@@ -172,15 +179,11 @@ def test_rollout_and_tuning_gradient_are_scatter_free_and_hoisted(paper_short):
     u0 = {p.key: jnp.asarray(p.to_unconstrained(v)) for p, v in start}
     fun = tuning.objective(spec)
     gradient = jax.jit(jax.grad(lambda u: fun(u)[0])).lower(u0).compile().as_text()
-    assert "scatter(" not in gradient and "xla_cpu_small_call" in gradient
-    # Every loop of the gradient sits inside a hoisted call: none runs thunk by thunk.
-    entry = gradient[gradient.index("ENTRY") :]
-    assert " while(" not in entry.split("\n}\n")[0]
+    assert "scatter(" not in gradient and _every_loop_hoisted(gradient)
 
 
 @pytest.mark.skipif(
-    not xla_setup.YNN_JAXLIB[0] <= (xla_setup.jaxlib_version() or (0, 0)) < xla_setup.YNN_JAXLIB[1],
-    reason="this jaxlib is not known to have the YNN fusion flag",
+    not xla_setup.knows_ynn_flag(xla_setup.jaxlib_version()), reason="this jaxlib may lack the YNN flag"
 )
 def test_an_adaptive_member_block_is_hoisted_without_library_fusions(paper_short):
     """Tsit5's stage sums over a block of 16 members: reductions that jaxlib 0.10 hands to
@@ -191,6 +194,4 @@ def test_an_adaptive_member_block_is_hoisted_without_library_fusions(paper_short
     cfg = scenario.replace(**{"options.integrator": "tsit5"}).config()
     block = ensemble.stack_members([params] * 16)
     hlo = jax.jit(lambda p: integrate.rollout(cfg, p, save=False)[0]).lower(block).compile().as_text()
-    assert "__ynn_fusion" not in hlo and "xla_cpu_small_call" in hlo
-    entry = hlo[hlo.index("ENTRY") :]
-    assert " while(" not in entry.split("\n}\n")[0]
+    assert "__ynn_fusion" not in hlo and _every_loop_hoisted(hlo)
