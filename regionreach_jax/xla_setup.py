@@ -1,4 +1,5 @@
-"""XLA:CPU's option for compiling a whole time-stepping loop as one kernel, set on import.
+"""XLA:CPU options set on import: a whole time-stepping loop compiled as one kernel, and the two
+settings that keep such kernels fast (no library calls inside, wide vectors).
 
 XLA:CPU runs a loop body one operation (thunk) at a time, at a fixed cost of about 0.1 µs
 each, so a step of a few hundred small operations costs 10-300x its arithmetic. Its
@@ -17,12 +18,21 @@ members of ``sweeps/stabilized_random.toml`` under tsit5: 14.2 µs per member-at
 blocks of 16, 5.6 µs with the option). The flag is set only for the jaxlib versions in
 :data:`YNN_JAXLIB`, since XLA aborts on a flag it does not know.
 
+A third option lets LLVM use 512-bit vectors where the CPU has them (XLA:CPU asks for 256
+by default): a member block's elementwise loops run along its 32 members, eight float64 to
+a vector instead of four. The arithmetic is the same, bit for bit (tested); LLVM uses no
+wider vector than the CPU has, so elsewhere the option is inert. Measured (float64, a 2-core
+AMD EPYC with AVX-512, fresh-process pairs): the 1024-member RK4 ensemble 1.2-1.25x the
+member-steps/s, a 32-member block's step 1.1x; one run's step unchanged (its arrays hold 8
+robots).
+
 The options live in ``XLA_FLAGS``, read once, when JAX starts its CPU backend: importing
-:mod:`regionreach_jax` before running any JAX computation sets them. A threshold or a YNN
-fusion list already in ``XLA_FLAGS`` is kept as it is (``...=0`` turns hoisting off), and
-other options there are kept beside them. The options are process-wide: other JAX code in
-the process gets them too (their effect there is the same kind: fewer, larger kernels for
-small loops, and reductions compiled by XLA rather than YNNPACK).
+:mod:`regionreach_jax` before running any JAX computation sets them. A threshold, a YNN
+fusion list or a vector width already in ``XLA_FLAGS`` is kept as it is (``...=0`` turns
+hoisting off), and other options there are kept beside them. The options are process-wide:
+other JAX code in the process gets them too (their effect there is the same kind: fewer,
+larger kernels for small loops, reductions compiled by XLA rather than YNNPACK, wider
+vectors).
 """
 
 from __future__ import annotations
@@ -42,6 +52,18 @@ YNN_VALUE = "-LIBRARY_FUSION_TYPE_REDUCE"
 """Reductions removed from XLA:CPU's YNNPACK fusions (the other fusion types kept)."""
 YNN_JAXLIB = ((0, 10), (0, 11))
 """``[first, past)`` (major, minor) jaxlib versions known to have :data:`YNN_FLAG`."""
+
+
+VECTOR_FLAG = "--xla_cpu_prefer_vector_width"
+VECTOR_WIDTH = 512
+"""Bits per vector LLVM may use in XLA:CPU's loops (XLA's default: 256)."""
+
+
+def with_wide_vectors(flags: str) -> str:
+    """``flags`` with :data:`VECTOR_FLAG` set to :data:`VECTOR_WIDTH`, unless it is there."""
+    if VECTOR_FLAG in flags:
+        return flags
+    return " ".join([*flags.split(), f"{VECTOR_FLAG}={VECTOR_WIDTH}"])
 
 
 def with_loop_hoisting(flags: str) -> str:
@@ -94,7 +116,7 @@ def _backend_started() -> bool:
 def enable_loop_hoisting() -> None:
     """Set the options in ``os.environ["XLA_FLAGS"]``; warn if JAX's backend already started."""
     flags = os.environ.get("XLA_FLAGS", "")
-    wanted = with_reductions_outside_ynn(with_loop_hoisting(flags), jaxlib_version())
+    wanted = with_wide_vectors(with_reductions_outside_ynn(with_loop_hoisting(flags), jaxlib_version()))
     if wanted == flags:
         return
     os.environ["XLA_FLAGS"] = wanted

@@ -132,6 +132,40 @@ def test_reductions_leave_ynnpack_only_where_jaxlib_knows_the_flag():
         assert option in os.environ["XLA_FLAGS"]  # this process: set on import
 
 
+def test_wide_vectors_keep_the_users_width():
+    option = f"{xla_setup.VECTOR_FLAG}={xla_setup.VECTOR_WIDTH}"
+    devices = "--xla_force_host_platform_device_count=2"
+    assert xla_setup.with_wide_vectors("") == option
+    assert xla_setup.with_wide_vectors(devices) == f"{devices} {option}"
+    mine = f"{xla_setup.VECTOR_FLAG}=256"
+    assert xla_setup.with_wide_vectors(f"{devices} {mine}") == f"{devices} {mine}"
+    assert option in os.environ["XLA_FLAGS"]  # this process: set on import
+
+
+_BLOCK_FINAL_STATE = """
+import hashlib, jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+import regionreach_jax as rr
+from regionreach_jax import ensemble, integrate
+scenario = rr.preset("paper").replace(t_final=0.05)
+members = [scenario.replace(**{"gains.K": [3.0 + 0.01 * m, 3.0]}).params() for m in range(32)]
+carry = integrate.rollout(scenario.config(), ensemble.stack_members(members), save=False)[0]
+print(hashlib.sha256(b"".join(np.asarray(a).tobytes() for a in jax.tree.leaves(carry.state))).hexdigest())
+"""
+
+
+def test_a_member_block_is_bit_identical_with_either_vector_width():
+    """512-bit vectors change how many members one instruction steps, not the arithmetic."""
+    digests = set()
+    for width in (256, xla_setup.VECTOR_WIDTH):
+        env = {**os.environ, "XLA_FLAGS": f"{xla_setup.VECTOR_FLAG}={width}"}
+        done = subprocess.run(
+            [sys.executable, "-c", _BLOCK_FINAL_STATE], capture_output=True, text=True, env=env, check=True
+        )
+        digests.add(done.stdout.strip())
+    assert len(digests) == 1
+
+
 def test_importing_after_jax_started_warns():
     code = "import jax; jax.numpy.zeros(1).block_until_ready(); import regionreach_jax"
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
