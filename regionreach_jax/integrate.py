@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import math
 from collections.abc import Callable
 
 import jax
@@ -1160,12 +1161,14 @@ def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int
         )
 
     # The start vector: entries spread over [-0.5, 0.5) by the golden ratio's multiples, one
-    # index across every leaf (so no leaf repeats another's). Sampled normals cost more to
+    # index across every leaf (so no leaf repeats another's), the same for every member (so
+    # a member's hint is its own run's, whatever its batch). Sampled normals cost more to
     # compile than the power iteration (measured: 6.1 s of 6.9, the normal's inverse erf
     # inlined per leaf); any vector not orthogonal to the dominant eigenvector will do.
     leaves, treedef = jax.tree.flatten(carry.state)
-    offsets = itertools.accumulate((leaf.size for leaf in leaves), initial=0)
-    v = jax.tree.unflatten(treedef, [_spread(leaf, start) for leaf, start in zip(leaves, offsets)])
+    run_sizes = [math.prod(leaf.shape[: leaf.ndim - num_batch]) for leaf in leaves]
+    offsets = itertools.accumulate(run_sizes, initial=0)
+    v = jax.tree.unflatten(treedef, [_spread(leaf, start, num_batch) for leaf, start in zip(leaves, offsets)])
 
     # J v by a forward difference, one field evaluation per iteration: a jvp compiled 2.2x
     # the field alone (the hint 3.2 s against 1.6 s), and the hint's few digits need no
@@ -1194,7 +1197,10 @@ def stiffness_hint(cfg: Config, params: Params, carry: Carry, *, iterations: int
 stiffness_hint_jit = jax.jit(stiffness_hint, static_argnames=("cfg", "iterations"))
 
 
-def _spread(leaf, start: int):
-    """``leaf``-shaped entries ``frac((start + k) / golden ratio) - 1/2``, ``k`` its flat index."""
-    index = start + jnp.arange(leaf.size, dtype=leaf.dtype).reshape(leaf.shape)
-    return jnp.mod(index * 0.6180339887498949, 1.0) - 0.5
+def _spread(leaf, start: int, num_batch: int):
+    """``leaf``-shaped entries ``frac((start + k) / golden ratio) - 1/2``, ``k`` the flat index
+    of an entry within one run (the trailing ``num_batch`` member axes broadcast)."""
+    run_shape = leaf.shape[: leaf.ndim - num_batch]
+    index = start + jnp.arange(math.prod(run_shape), dtype=leaf.dtype)
+    index = index.reshape(run_shape + (1,) * num_batch)
+    return jnp.broadcast_to(jnp.mod(index * 0.6180339887498949, 1.0) - 0.5, leaf.shape)

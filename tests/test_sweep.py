@@ -159,6 +159,49 @@ def test_member_blocks_and_padding_change_no_result(mixed, mixed_rows):
         np.testing.assert_allclose(blocked[key], whole[key], rtol=1e-12, err_msg=key)
 
 
+def test_dispatch_lanes_run_members_side_by_side_bit_for_bit(mixed, monkeypatch):
+    """Six members in blocks of two dealt into one lane or three (a thread each): the same
+    metrics, bit for bit; the diverging member stays in its lane. A member's stiffness hint
+    is its own run's, whatever its lane (the power iteration starts alike in every member),
+    to 1e-6: programs of other widths differ in the last bit, and the hint's forward
+    differences (a step of sqrt(eps)) magnify that to about 1e-10."""
+    import jax.numpy as jnp
+
+    from regionreach_jax import integrate
+
+    cfg = mixed.base.config()
+    params = sw.member_params(mixed, range(6), jnp.float64)
+    results = {}
+    for lanes in ("1", "3"):
+        monkeypatch.setenv("REGIONREACH_LANES", lanes)
+        assert ensemble.dispatch_lanes(3) == int(lanes)
+        summary, last = ensemble.run_members(cfg, params, block_size=2, keep_last=True)
+        assert len(last.carries) == int(lanes)
+        results[lanes] = summary, last.stiffness_hints()
+    (one, one_hints), (three, three_hints) = results["1"], results["3"]
+    assert list(rr.status_names(three["status_code"]))[2] == "diverged"
+    for key in one:
+        np.testing.assert_array_equal(three[key], one[key], err_msg=key)
+    np.testing.assert_allclose(three_hints, one_hints, rtol=1e-6)
+    alone = sw.member_scenario(mixed, 4)
+    carry = integrate.rollout(alone.config(), alone.params(), save=False)[0]
+    hint = integrate.stiffness_hint_jit(alone.config(), alone.params(), carry)
+    np.testing.assert_allclose(one_hints[4], hint, rtol=1e-6)
+
+
+def test_dispatch_lanes_follow_the_devices_the_process_chose(monkeypatch):
+    monkeypatch.delenv("REGIONREACH_LANES", raising=False)
+    cores = len(os.sched_getaffinity(0))
+    assert ensemble.dispatch_lanes(64) == min(cores, 64)  # one CPU device: a lane per core
+    assert ensemble.dispatch_lanes(1) == 1
+    assert ensemble.dispatch_lanes(64, backend="gpu") == 1  # a GPU steps a device's share at once
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert ensemble.dispatch_lanes(64) == 1  # the CLI's and Dask's device per core
+    monkeypatch.setenv("REGIONREACH_LANES", "two")
+    with pytest.raises(ValueError, match="REGIONREACH_LANES: expected a positive integer"):
+        ensemble.dispatch_lanes(64)
+
+
 def test_interrupted_sweep_resumes_to_the_identical_table(mixed, mixed_rows, tmp_path):
     out = tmp_path / "sweep"
     partial = sw.sweep(mixed, out, chunk_size=CHUNK, max_chunks=1)
