@@ -24,6 +24,7 @@ Unconstrained values ``U`` are a dict by tuned key whose arrays carry the member
 
 from __future__ import annotations
 
+import concurrent.futures
 import csv
 import dataclasses
 import hashlib
@@ -311,8 +312,12 @@ class Engine:
         chosen = spec.population.block_size if spec.population else None
         self.block_size = min(chosen, per_device) if chosen else ensemble.member_block(per_device)
         per_device = -(-per_device // self.block_size) * self.block_size
-        self.size, self.lanes, self.padded = size, lanes, per_device * len(devices)
         self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+        # On one CPU device, the blocks in a thread per core (ensemble.dispatch_lanes).
+        self.threads = ensemble.dispatch_lanes(per_device // self.block_size, self.mesh)
+        per_device = -(-per_device // (self.threads * self.block_size)) * self.threads * self.block_size
+        self.size, self.lanes, self.padded = size, lanes, per_device * len(devices)
+        self._compiled = set()
         params = scenario.params(dtype)
         if self.seeds:
             x0s, v0s = seeded_starts(spec, self.seeds, dtype)
@@ -332,11 +337,9 @@ class Engine:
         if repeat > 1:  # every member's values on each of its lanes
             u = {key: jnp.repeat(jnp.asarray(v), repeat, axis=-1) for key, v in u.items()}
             frozen = np.repeat(frozen, repeat)
-        padded_frozen = jnp.asarray(np.r_[frozen, np.ones(self.padded - self.lanes, bool)])
-        values, terms, grads = _population_program(gradient)(
-            ensemble._pad_members(u, self.padded),  # copies of the last member
-            self.base,
-            padded_frozen,
+        padded_frozen = np.r_[frozen, np.ones(self.padded - self.lanes, bool)]
+        args = (ensemble._pad_members(u, self.padded), self.base, padded_frozen)  # copies of the last member
+        options = dict(
             cfg=self.cfg,
             settings=self.spec.loss,
             checkpoint_every=self.spec.checkpoint_every,
@@ -345,12 +348,27 @@ class Engine:
             mesh=self.mesh,
             gradient=gradient,
         )
+        values, terms, grads = self._run(_population_program(gradient), args, options)
 
         def per_member(leaf):  # the mean over a member's lanes (exact for one lane)
             leaf = np.asarray(leaf)[..., : self.lanes]
             return leaf.reshape(leaf.shape[:-1] + (self.size, repeat)).mean(axis=-1)
 
         return per_member(values), jax.tree.map(per_member, terms), jax.tree.map(per_member, grads)
+
+    def _run(self, program, args, options):
+        """``program(*args)`` over the padded members, in :attr:`threads` lanes of members side
+        by side (each lane's outputs joined along the member axis); the same numbers either way."""
+        if self.threads == 1:
+            return program(*args, **options)
+        share = self.padded // self.threads
+        parts = [ensemble._lane_slice(args, k * share, (k + 1) * share) for k in range(self.threads)]
+        if options["gradient"] not in self._compiled:  # once, here: not once per thread
+            program.lower(*parts[0], **options).compile()
+            self._compiled.add(options["gradient"])
+        with concurrent.futures.ThreadPoolExecutor(self.threads) as pool:
+            outputs = list(pool.map(lambda part: jax.block_until_ready(program(*part, **options)), parts))
+        return jax.tree.map(lambda *lanes: np.concatenate([np.asarray(x) for x in lanes], axis=-1), *outputs)
 
 
 # ----------------------------------------------------------------------------- claims of members

@@ -141,6 +141,24 @@ def test_the_member_block_is_the_files_or_the_sweeps():
     assert pop.Engine(tune_lib.parse_tune(tune_data()), 3, jnp.float64).block_size == min(2, share(3))
 
 
+def test_the_engines_thread_lanes_change_no_number(monkeypatch):
+    """Four members in blocks of two, as one lane or two (a thread each, on one CPU device):
+    the same losses and terms, bit for bit, frozen members included."""
+    spec = tune_lib.parse_tune(tune_data(overrides={"t_final": 0.05}))
+    u = pop.to_unconstrained(spec, pop.draw(spec, 4, 0), jnp.float64)
+    frozen = np.array([False, True, False, False])
+    results = []
+    for lanes in ("1", "2"):
+        monkeypatch.setenv("REGIONREACH_LANES", lanes)
+        engine = pop.Engine(spec, 4, jnp.float64)
+        assert engine.threads == int(lanes) and engine.padded == 4
+        results.append(engine(u, frozen, gradient=False))
+    (one_values, one_terms, _), (two_values, two_terms, _) = results
+    np.testing.assert_array_equal(two_values, one_values)
+    for key in one_terms:
+        np.testing.assert_array_equal(two_terms[key], one_terms[key], err_msg=key)
+
+
 def test_bad_starting_tables_get_clear_errors(tmp_path):
     spec = tune_lib.parse_tune(tune_data())
     rows = [{"member": 0, "gains.eta": 1.0, "status": "completed"}]
