@@ -154,7 +154,8 @@ def _pad_members(params: Params, total: int) -> Params:
 
 
 def dispatch_lanes(blocks: int, mesh=None, backend: str | None = None) -> int:
-    """Independent lanes of member blocks that :func:`run_members` dispatches side by side.
+    """Independent lanes of member blocks that :func:`run_members`, :func:`run_queue` and the
+    tuner's ``population.Engine`` run side by side.
 
     XLA:CPU compiles a member block's time loop into one kernel, which runs on one core, and
     runs one device's dispatches one after another. A process on one CPU device (the Python
@@ -375,26 +376,53 @@ def run_queue(
     each member block. At each segment's end a slot whose member has finished takes the next
     waiting member, and the running members are packed into each device's first blocks, so
     a block costs about its members' mean, not its slowest member, and a member left running
-    alone steps one narrow block, not a wide one.
+    alone steps one narrow block, not a wide one. On one CPU device the members are dealt
+    round :func:`dispatch_lanes` (a queue of ``slots`` slots and a thread each), in order.
 
-    Each member takes the steps of its own run whatever its slot and its block-mates, so the
-    metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
+    Each member takes the steps of its own run whatever its slot, lane and block-mates, so
+    the metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
     """
     batch = jax.tree.leaves(params)[-1].shape[-1]
     active = batch if active is None else active
     params = jax.tree.map(np.asarray, params)  # gathered on the host at every refill
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
-    devices = mesh.devices.size
-    waiting = list(range(active))
-    _, member_of = _placed(np.full(size, -1), [], waiting[:size], devices)
-    del waiting[:size]
-    slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
-    carry = _started(cfg, slot_params, member_of < 0, mesh)
+    lanes = dispatch_lanes(-(-active // block), mesh)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
+    options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
+    # Interleaved, so that every lane gets its share of the first (often slowest) members.
+    starts = [_queue_start(cfg, params, list(range(k, active, lanes)), mesh, size) for k in range(lanes)]
+    if lanes == 1:
+        results = _queue_lane(cfg, params, *starts[0], mesh=mesh, options=options)
+    else:
+        slot_params, carry = starts[0][:2]  # compiled once, here: not once per thread
+        _ensemble_segment.lower(slot_params, carry, **options).compile()
+        metrics.summarize_jit.lower(slot_params, carry, cfg=cfg).compile()
+        with concurrent.futures.ThreadPoolExecutor(lanes) as pool:
+            parts = list(
+                pool.map(lambda start: _queue_lane(cfg, params, *start, mesh=mesh, options=options), starts)
+            )
+        results = {member: row for part in parts for member, row in part.items()}
+    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
+
+
+def _queue_start(cfg: Config, params: Params, waiting: list, mesh, size: int):
+    """A queue's first slots: ``(slot_params, carry, member_of, waiting)``, the members of
+    ``waiting`` placed in order (:func:`_placed`), those left waiting after them."""
+    _, member_of = _placed(np.full(size, -1), [], waiting[:size], mesh.devices.size)
+    slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
+    return slot_params, _started(cfg, slot_params, member_of < 0, mesh), member_of, waiting[size:]
+
+
+def _queue_lane(
+    cfg: Config, params: Params, slot_params, carry, member_of, waiting, *, mesh, options
+) -> dict:
+    """One queue to its end from :func:`_queue_start`: ``{member: its metrics}``."""
+    size, devices = len(member_of), mesh.devices.size
+    count = int(np.sum(member_of >= 0)) + len(waiting)
+    waiting = list(waiting)
     results: dict[int, dict] = {}
-    while len(results) < active:
-        options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
+    while len(results) < count:
         carry = _ensemble_segment(slot_params, carry, **options)
         done = _finished(cfg, carry) & (member_of >= 0)
         if not done.any():
@@ -402,7 +430,7 @@ def run_queue(
         summary = jax.tree.map(np.asarray, metrics.summarize_jit(slot_params, carry, cfg=cfg))
         for slot in np.flatnonzero(done):
             results[int(member_of[slot])] = {k: v[..., slot] for k, v in summary.items()}
-        if len(results) == active:
+        if len(results) == count:
             break
         running = np.flatnonzero((member_of >= 0) & ~done)
         starting = waiting[: size - len(running)]
@@ -411,7 +439,7 @@ def run_queue(
         slot_params = _on_mesh(_take_members(params, np.maximum(member_of, 0)), mesh)
         fresh = _started(cfg, slot_params, member_of < 0, mesh)
         carry = _arranged(fresh, carry, source)
-    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
+    return results
 
 
 def metric_rows(batched: dict, dt: float) -> list[dict]:

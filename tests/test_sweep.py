@@ -425,10 +425,11 @@ def test_the_queue_packs_running_members_into_each_devices_first_slots():
     assert sorted(slots.tolist()) == list(range(16))  # a full queue uses every slot once
 
 
-def test_a_recheck_queue_gives_each_member_its_own_run():
+def test_a_recheck_queue_gives_each_member_its_own_run(monkeypatch):
     """``run_queue``: 5 members through 2 slots (finished slots refilled at segment ends)
     equal ``run_members`` on all 5 at once, member by member (to round-off, as in
-    test_solvers' ensemble test: an accept/reject at a ratio within round-off of 1 may flip)."""
+    test_solvers' ensemble test: an accept/reject at a ratio within round-off of 1 may flip);
+    dealt into one queue or three (dispatch lanes, a thread each), bit for bit."""
     base = rr.preset("paper-stabilized").replace(
         t_final=0.3, **{"options.integrator": "tsit5", "options.rtol": 1e-8}
     )
@@ -445,6 +446,12 @@ def test_a_recheck_queue_gives_each_member_its_own_run():
         assert a["steps"] == pytest.approx(b["steps"], rel=0.02)
         for key in ("min_distance", "final_max_velocity_error", "final_max_violation", "max_abs_tau"):
             assert a[key] == pytest.approx(b[key], rel=1e-8, abs=1e-12), key
+    lanes = {}
+    for count in ("1", "3"):
+        monkeypatch.setenv("REGIONREACH_LANES", count)
+        lanes[count] = ensemble.run_queue(base.config(), params, slots=2)
+    for key in lanes["1"]:
+        np.testing.assert_array_equal(lanes["3"][key], lanes["1"][key], err_msg=key)
 
 
 def test_the_recheck_queues_the_earliest_rk4_stops_first(monkeypatch):
