@@ -13,6 +13,7 @@ import concurrent.futures
 import dataclasses
 import functools
 import os
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -187,6 +188,24 @@ def _lane_slice(params: Params, start: int, stop: int) -> Params:
     )
 
 
+def side_by_side(lane, lanes_args: list) -> list:
+    """``[lane(stop, *args) for args in lanes_args]``, each in a thread of its own (results in
+    order). An exception in the caller (Ctrl-C) sets the ``threading.Event`` ``stop``, which
+    a lane reads between its segments, so its thread ends soon after, not at its last one."""
+    stop = threading.Event()
+    with concurrent.futures.ThreadPoolExecutor(len(lanes_args)) as pool:
+        futures = [pool.submit(lane, stop, *args) for args in lanes_args]
+        try:
+            done, _ = concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_EXCEPTION)
+            for future in done:  # the first failure, whichever lane it is in
+                if future.exception() is not None:
+                    raise future.exception()
+            return [future.result() for future in futures]
+        except BaseException:
+            stop.set()
+            raise
+
+
 def run_members(
     cfg: Config,
     params: Params,
@@ -236,8 +255,10 @@ def run_members(
     blocks = -(-total // min(segments, total))
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
 
-    def run_lane(lane_params, carry):
+    def run_lane(stop, lane_params, carry):
         for _ in range(-(-total // blocks)):
+            if stop.is_set():
+                break
             carry = _ensemble_segment(lane_params, carry, **options)
             # Reading the flags blocks: no pile-up of dispatched segments.
             if _finished(cfg, carry).all():
@@ -245,14 +266,13 @@ def run_members(
         return carry
 
     if lanes == 1:
-        carries = [run_lane(lane_params[0], carries[0])]
+        carries = [run_lane(threading.Event(), lane_params[0], carries[0])]
     else:
         # One thread per lane (the runtime runs one device's dispatches one after another, a
         # thread's call while the others wait on theirs); compiled first, so that the
         # threads do not each compile the segment.
         _ensemble_segment.lower(lane_params[0], carries[0], **options).compile()
-        with concurrent.futures.ThreadPoolExecutor(lanes) as pool:
-            carries = list(pool.map(run_lane, lane_params, carries))
+        carries = side_by_side(run_lane, list(zip(lane_params, carries)))
     summaries = [metrics.summarize_jit(p, c, cfg=cfg) for p, c in zip(lane_params, carries)]
     summary = jax.tree.map(
         lambda *lane: np.concatenate([np.asarray(x) for x in lane], -1)[..., :batch], *summaries
@@ -392,16 +412,14 @@ def run_queue(
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
     # Interleaved, so that every lane gets its share of the first (often slowest) members.
     starts = [_queue_start(cfg, params, list(range(k, active, lanes)), mesh, size) for k in range(lanes)]
+    lane = functools.partial(_queue_lane, cfg, params, mesh=mesh, options=options)
     if lanes == 1:
-        results = _queue_lane(cfg, params, *starts[0], mesh=mesh, options=options)
+        results = lane(threading.Event(), *starts[0])
     else:
         slot_params, carry = starts[0][:2]  # compiled once, here: not once per thread
         _ensemble_segment.lower(slot_params, carry, **options).compile()
         metrics.summarize_jit.lower(slot_params, carry, cfg=cfg).compile()
-        with concurrent.futures.ThreadPoolExecutor(lanes) as pool:
-            parts = list(
-                pool.map(lambda start: _queue_lane(cfg, params, *start, mesh=mesh, options=options), starts)
-            )
+        parts = side_by_side(lane, starts)
         results = {member: row for part in parts for member, row in part.items()}
     return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
 
@@ -415,14 +433,15 @@ def _queue_start(cfg: Config, params: Params, waiting: list, mesh, size: int):
 
 
 def _queue_lane(
-    cfg: Config, params: Params, slot_params, carry, member_of, waiting, *, mesh, options
+    cfg: Config, params: Params, stop, slot_params, carry, member_of, waiting, *, mesh, options
 ) -> dict:
-    """One queue to its end from :func:`_queue_start`: ``{member: its metrics}``."""
+    """One queue to its end from :func:`_queue_start` (or until ``stop`` is set):
+    ``{member: its metrics}``."""
     size, devices = len(member_of), mesh.devices.size
     count = int(np.sum(member_of >= 0)) + len(waiting)
     waiting = list(waiting)
     results: dict[int, dict] = {}
-    while len(results) < count:
+    while len(results) < count and not stop.is_set():
         carry = _ensemble_segment(slot_params, carry, **options)
         done = _finished(cfg, carry) & (member_of >= 0)
         if not done.any():

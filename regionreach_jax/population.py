@@ -24,7 +24,6 @@ Unconstrained values ``U`` are a dict by tuned key whose arrays carry the member
 
 from __future__ import annotations
 
-import concurrent.futures
 import csv
 import dataclasses
 import hashlib
@@ -366,8 +365,9 @@ class Engine:
         if options["gradient"] not in self._compiled:  # once, here: not once per thread
             program.lower(*parts[0], **options).compile()
             self._compiled.add(options["gradient"])
-        with concurrent.futures.ThreadPoolExecutor(self.threads) as pool:
-            outputs = list(pool.map(lambda part: jax.block_until_ready(program(*part, **options)), parts))
+        outputs = ensemble.side_by_side(
+            lambda stop, *part: jax.block_until_ready(program(*part, **options)), parts
+        )
         return jax.tree.map(lambda *lanes: np.concatenate([np.asarray(x) for x in lanes], axis=-1), *outputs)
 
 

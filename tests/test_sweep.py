@@ -189,6 +189,27 @@ def test_dispatch_lanes_run_members_side_by_side_bit_for_bit(mixed, monkeypatch)
     np.testing.assert_allclose(one_hints[4], hint, rtol=1e-6)
 
 
+def test_a_failing_lane_stops_the_others_between_their_segments():
+    """``side_by_side``: an exception in one lane (or Ctrl-C in the caller) reaches the caller,
+    and the other lanes stop at their next check, not at their last segment."""
+    import time
+
+    seen = []
+
+    def lane(stop, name):
+        if name == "bad":
+            raise RuntimeError("lane failed")
+        deadline = time.monotonic() + 30.0
+        while not stop.is_set() and time.monotonic() < deadline:  # a long lane, segment by segment
+            time.sleep(0.01)
+        seen.append(stop.is_set())
+
+    with pytest.raises(RuntimeError, match="lane failed"):
+        ensemble.side_by_side(lane, [("long",), ("bad",)])  # the caller waits on "long" first
+    assert seen == [True]
+    assert ensemble.side_by_side(lambda stop, a, b: a + b, [(1, 2), (3, 4)]) == [3, 7]
+
+
 def test_dispatch_lanes_follow_the_devices_the_process_chose(monkeypatch):
     monkeypatch.delenv("REGIONREACH_LANES", raising=False)
     cores = len(os.sched_getaffinity(0))
