@@ -212,7 +212,7 @@ def test_a_failing_lane_stops_the_others_between_their_segments():
 
 def test_dispatch_lanes_follow_the_devices_the_process_chose(monkeypatch):
     monkeypatch.delenv("REGIONREACH_LANES", raising=False)
-    cores = len(os.sched_getaffinity(0))
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     assert ensemble.dispatch_lanes(64) == min(cores, 64)  # one CPU device: a lane per core
     assert ensemble.dispatch_lanes(1) == 1
     assert ensemble.dispatch_lanes(64, backend="gpu") == 1  # a GPU steps a device's share at once
