@@ -35,7 +35,9 @@ demo: $(STAMP)
 # (355 tests), slow 5.0 min (20), 12.0 min for the test command; later that day, on clean
 # clones, 359 fast tests 9.3 and 5.5 min, slow 4.9 and 3.2 min: 14.4 and 8.8 min in all;
 # that evening 362 fast 7.2 min, slow 4.1 min, 11.4 min for the test command; late that
-# night 364 fast 7.1 min, slow 4.3 min, 11.6 min with the venv.
+# night 364 fast 7.1 min, slow 4.3 min, 11.6 min with the venv. On 2026-12-22 (512-bit
+# vectors, a lane of member blocks per core in each worker): 370 fast 5.2 min, slow 3.4 min
+# (20), 8.7 min for the test command on a clean clone.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
