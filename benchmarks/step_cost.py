@@ -22,9 +22,11 @@ constants left out). The floor is XLA's cost analysis of one attempt (flops) ove
 of a dense float64 matmul measured in the same process, per robot.
 
 Each repeat runs every checkout in a fresh process, one after the other (interleaved), and
-the table gives the median and the spread (min-max) over repeats.
+the table gives the median and the spread (min-max) over repeats. The processes get one host
+device per core (``--devices K``: K; 1 is a plain Python process, the API's default, where
+this package steps member blocks in a lane per core, ``ensemble.dispatch_lanes``).
 
-    python benchmarks/step_cost.py [--members 1024] [--repeats 3] [--baseline DIR] [--json PATH]
+    python benchmarks/step_cost.py [--members 1024] [--repeats 3] [--baseline DIR] [--devices K] [--json PATH]
 """
 
 from __future__ import annotations
@@ -200,11 +202,14 @@ print("ROWS " + json.dumps(rows))
 """
 
 
-def run_worker(checkout: pathlib.Path, members: int) -> list[dict]:
-    """One fresh process importing the package from ``checkout``; its rows."""
+def run_worker(checkout: pathlib.Path, members: int, devices: int | None = None) -> list[dict]:
+    """One fresh process importing the package from ``checkout``; its rows. ``devices``: host
+    devices (default one per core); 1 leaves ``XLA_FLAGS`` unset, as a plain Python process has it."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "REGIONREACH_COMPILE_CACHE")}
     env["PYTHONPATH"] = str(checkout)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    devices = devices or os.cpu_count() or 1
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as script:
         script.write(WORKER)
     try:
@@ -240,12 +245,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--baseline", type=pathlib.Path, help="another checkout to time side by side")
     parser.add_argument("--json", type=pathlib.Path, help="also write the figures as JSON")
+    parser.add_argument(
+        "--devices",
+        type=int,
+        help="host devices per worker (default: one per core; 1: a plain Python process)",
+    )
     args = parser.parse_args(argv)
     checkouts = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
     samples: dict[tuple, list[dict]] = {}
     for repeat in range(args.repeats):
         for name, path in checkouts.items():
-            for row in run_worker(path, args.members):
+            for row in run_worker(path, args.members, args.devices):
                 samples.setdefault((row["kind"], row["members"], name), []).append(row)
             print(f"repeat {repeat + 1}/{args.repeats}: {name} done", file=sys.stderr)
     rows = []
@@ -259,7 +269,11 @@ def main(argv=None) -> dict:
         rows.append(row)
     rows.sort(key=lambda r: (r["kind"], r["members"], r["checkout"] != "this"))
 
-    print(f"float64, {os.cpu_count()} cores; median [min-max] of {args.repeats} interleaved repeats")
+    devices = args.devices or os.cpu_count() or 1
+    print(
+        f"float64, {os.cpu_count()} cores, {devices} host devices; "
+        f"median [min-max] of {args.repeats} interleaved repeats"
+    )
     print(
         f"{'kind':<11}{'B':>6}{'checkout':>10}{'instr':>7}{'fusion':>7}{'copy':>6}"
         f"{'us/step':>27}{'member-steps/s':>30}{'floor ns/robot-step':>21}"
@@ -296,7 +310,9 @@ def main(argv=None) -> dict:
             print(line)
     from timing import write_json
 
-    write_json(args.json, {"members": args.members, "repeats": args.repeats, "rows": rows})
+    write_json(
+        args.json, {"members": args.members, "repeats": args.repeats, "devices": devices, "rows": rows}
+    )
     return {"rows": rows}
 
 
