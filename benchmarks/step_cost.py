@@ -202,12 +202,11 @@ print("ROWS " + json.dumps(rows))
 """
 
 
-def run_worker(checkout: pathlib.Path, members: int, devices: int | None = None) -> list[dict]:
+def run_worker(checkout: pathlib.Path, members: int, devices: int) -> list[dict]:
     """One fresh process importing the package from ``checkout``; its rows. ``devices``: host
-    devices (default one per core); 1 leaves ``XLA_FLAGS`` unset, as a plain Python process has it."""
+    devices; 1 leaves ``XLA_FLAGS`` unset, as a plain Python process has it."""
     env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "REGIONREACH_COMPILE_CACHE")}
     env["PYTHONPATH"] = str(checkout)
-    devices = devices or os.cpu_count() or 1
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as script:
@@ -251,11 +250,12 @@ def main(argv=None) -> dict:
         help="host devices per worker (default: one per core; 1: a plain Python process)",
     )
     args = parser.parse_args(argv)
+    devices = args.devices or os.cpu_count() or 1
     checkouts = {"this": ROOT} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
     samples: dict[tuple, list[dict]] = {}
     for repeat in range(args.repeats):
         for name, path in checkouts.items():
-            for row in run_worker(path, args.members, args.devices):
+            for row in run_worker(path, args.members, devices):
                 samples.setdefault((row["kind"], row["members"], name), []).append(row)
             print(f"repeat {repeat + 1}/{args.repeats}: {name} done", file=sys.stderr)
     rows = []
@@ -269,7 +269,6 @@ def main(argv=None) -> dict:
         rows.append(row)
     rows.sort(key=lambda r: (r["kind"], r["members"], r["checkout"] != "this"))
 
-    devices = args.devices or os.cpu_count() or 1
     print(
         f"float64, {os.cpu_count()} cores, {devices} host devices; "
         f"median [min-max] of {args.repeats} interleaved repeats"

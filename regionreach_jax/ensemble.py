@@ -181,11 +181,10 @@ def dispatch_lanes(blocks: int, mesh=None, backend: str | None = None) -> int:
     return max(1, min(cores, blocks))
 
 
-def _lane_slice(params: Params, start: int, stop: int) -> Params:
-    """Members ``start:stop`` of host-side ``params`` (shared integer leaves kept whole)."""
-    return jax.tree.map(
-        lambda leaf: np.asarray(leaf)[..., start:stop] if _is_member_leaf(leaf) else leaf, params
-    )
+def _joined(lanes: list):
+    """The lanes' outputs (pytrees of ``[..., members]`` leaves) joined along the member axis,
+    on the host."""
+    return jax.tree.map(lambda *parts: np.concatenate([np.asarray(p) for p in parts], axis=-1), *lanes)
 
 
 def side_by_side(lane, lanes_args: list) -> list:
@@ -246,7 +245,7 @@ def run_members(
     params = _pad_members(params, size)
     frozen = np.arange(size) >= (batch if active is None else active)
     lane_params = [
-        _on_mesh(_lane_slice(params, k * per_lane, (k + 1) * per_lane), mesh) for k in range(lanes)
+        _on_mesh(_take_members(params, slice(k * per_lane, (k + 1) * per_lane)), mesh) for k in range(lanes)
     ]
     carries = [
         _started(cfg, p, frozen[k * per_lane : (k + 1) * per_lane], mesh) for k, p in enumerate(lane_params)
@@ -273,10 +272,8 @@ def run_members(
         # threads do not each compile the segment.
         _ensemble_segment.lower(lane_params[0], carries[0], **options).compile()
         carries = side_by_side(run_lane, list(zip(lane_params, carries)))
-    summaries = [metrics.summarize_jit(p, c, cfg=cfg) for p, c in zip(lane_params, carries)]
-    summary = jax.tree.map(
-        lambda *lane: np.concatenate([np.asarray(x) for x in lane], -1)[..., :batch], *summaries
-    )
+    summaries = _joined([metrics.summarize_jit(p, c, cfg=cfg) for p, c in zip(lane_params, carries)])
+    summary = jax.tree.map(lambda leaf: leaf[..., :batch], summaries)
     if not keep_last:
         return summary
     return summary, LastStates(cfg, tuple(lane_params), tuple(carries), batch)
@@ -296,7 +293,7 @@ class LastStates:
         """``[members]`` :func:`integrate.stiffness_hint` at each member's last good state
         (one compile, 1.6-3 s on 2 cores: callers ask only when a hint explains something)."""
         lanes = [integrate.stiffness_hint_jit(self.cfg, p, c) for p, c in zip(self.params, self.carries)]
-        return np.concatenate([np.asarray(hints) for hints in lanes], axis=-1)[: self.members]
+        return _joined(lanes)[: self.members]
 
 
 def _member_layout(batch: int, block_size: int | None = None, queue: bool = False):
@@ -335,8 +332,9 @@ def _started(cfg: Config, params: Params, frozen, mesh) -> integrate.Carry:
 
 
 def _take_members(params: Params, members) -> Params:
-    """``params`` of the members ``members`` (indices along the member axis), gathered on the
-    host: a few small arrays, where a jitted gather was a compile of its own (0.3-0.5 s)."""
+    """``params`` of the members ``members`` (indices or a slice along the member axis),
+    gathered on the host: a few small arrays, where a jitted gather was a compile of its own
+    (0.3-0.5 s)."""
     return jax.tree.map(
         lambda leaf: np.asarray(leaf)[..., members] if _is_member_leaf(leaf) else leaf, params
     )

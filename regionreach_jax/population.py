@@ -361,14 +361,14 @@ class Engine:
         if self.threads == 1:
             return program(*args, **options)
         share = self.padded // self.threads
-        parts = [ensemble._lane_slice(args, k * share, (k + 1) * share) for k in range(self.threads)]
+        parts = [ensemble._take_members(args, slice(k * share, (k + 1) * share)) for k in range(self.threads)]
         if options["gradient"] not in self._compiled:  # once, here: not once per thread
             program.lower(*parts[0], **options).compile()
             self._compiled.add(options["gradient"])
         outputs = ensemble.side_by_side(
             lambda stop, *part: jax.block_until_ready(program(*part, **options)), parts
         )
-        return jax.tree.map(lambda *lanes: np.concatenate([np.asarray(x) for x in lanes], axis=-1), *outputs)
+        return ensemble._joined(outputs)
 
 
 # ----------------------------------------------------------------------------- claims of members

@@ -59,11 +59,14 @@ VECTOR_WIDTH = 512
 """Bits per vector LLVM may use in XLA:CPU's loops (XLA's default: 256)."""
 
 
+def _with_flag(flags: str, flag: str, value) -> str:
+    """``flags`` with ``flag=value`` appended, unless ``flags`` already sets ``flag``."""
+    return flags if flag in flags else " ".join([*flags.split(), f"{flag}={value}"])
+
+
 def with_wide_vectors(flags: str) -> str:
     """``flags`` with :data:`VECTOR_FLAG` set to :data:`VECTOR_WIDTH`, unless it is there."""
-    if VECTOR_FLAG in flags:
-        return flags
-    return " ".join([*flags.split(), f"{VECTOR_FLAG}={VECTOR_WIDTH}"])
+    return _with_flag(flags, VECTOR_FLAG, VECTOR_WIDTH)
 
 
 def with_loop_hoisting(flags: str) -> str:
@@ -88,9 +91,7 @@ def knows_ynn_flag(jaxlib_version: tuple[int, int] | None) -> bool:
 def with_reductions_outside_ynn(flags: str, jaxlib_version: tuple[int, int] | None) -> str:
     """``flags`` with :data:`YNN_FLAG` set to :data:`YNN_VALUE` where :func:`knows_ynn_flag`,
     unless ``flags`` already sets it."""
-    if YNN_FLAG in flags or not knows_ynn_flag(jaxlib_version):
-        return flags
-    return " ".join([*flags.split(), f"{YNN_FLAG}={YNN_VALUE}"])
+    return _with_flag(flags, YNN_FLAG, YNN_VALUE) if knows_ynn_flag(jaxlib_version) else flags
 
 
 def jaxlib_version() -> tuple[int, int] | None:
