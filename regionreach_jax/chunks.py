@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .ensemble import default_chunk_size, member_block, queue_block
+from .ensemble import default_chunk_size, lane_count, member_block, queue_block
 from .simulation import RECHECK_DEFAULTS
 
 if TYPE_CHECKING:  # annotations only: the sweep file sits above its storage
@@ -78,16 +78,23 @@ def _id_ranges(ids) -> str:
 def host_devices() -> dict:
     """This process' devices, as a sweep's layout records them (an executor's workers are
     asked for theirs before a sweep is planned)."""
-    return {"backend": jax.default_backend(), "local_devices": len(jax.local_devices())}
+    return {
+        "backend": jax.default_backend(),
+        "local_devices": len(jax.local_devices()),
+        "lanes": lane_count(),
+    }
 
 
-def device_layout(chunk: int, backend: str, local_devices: int, recheck: bool = False) -> dict:
+def device_layout(
+    chunk: int, backend: str, local_devices: int, recheck: bool = False, lanes: int = 1
+) -> dict:
     """How :func:`run_members` lays a chunk of ``chunk`` members out on ``local_devices``
-    devices: the width of the member blocks one device steps together (what changes the
-    compiled program, and so the last digit of some results); with ``recheck``, also the
-    recheck queue's (:func:`run_queue`)."""
+    devices stepped in ``lanes`` (:func:`~regionreach_jax.ensemble.lane_count`): the width of
+    the member blocks one device steps together (what changes the compiled program, and so
+    the last digit of some results); with ``recheck``, also the recheck queue's
+    (:func:`run_queue`)."""
     per_device = -(-chunk // min(local_devices, chunk))
-    block = member_block(per_device, backend)
+    block = member_block(per_device, backend, lanes)
     layout = {"backend": backend, "local_devices": local_devices, "member_block": block}
     if recheck:
         layout["queue_block"] = queue_block(block, backend)
@@ -153,6 +160,10 @@ def check_state(previous: dict, wanted: dict, out: pathlib.Path) -> None:
             "never mixed: give the same devices per process (XLA_FLAGS="
             "--xla_force_host_platform_device_count=K, or --dask local:N)"
         )
+        block = (previous.get("layout") or {}).get("member_block")
+        if block is not None and block != wanted["layout"].get("member_block"):
+            # Folders planned before 2026-12-25 stepped blocks of 32 on a CPU (now at most 48).
+            hint += f" and the same member block (REGIONREACH_MEMBER_BLOCK={block})"
     raise ValueError(
         f"{out}: holds chunks of a different sweep setup: {', '.join(differences)}{hint}; "
         "use another --out folder or the same settings"
@@ -253,7 +264,7 @@ def plan(spec: SweepSpec, out_dir, *, chunk_size: int | None = None, dtype=None,
     processes may plan the same folder at once. A folder that holds chunks of another setup
     (another sweep, chunk size, dtype or device layout) is refused with the differences named.
 
-    ``devices``: ``{"backend", "local_devices"}`` of the processes that will run the chunks
+    ``devices``: ``{"backend", "local_devices", "lanes"}`` of the processes that will run the chunks
     (default: this one's, :func:`host_devices`).
     """
     dtype_name = jnp.dtype(dtype or jnp.result_type(float)).name

@@ -44,11 +44,21 @@ def select_member(params: Params, index: int) -> Params:
     )
 
 
-MEMBER_BLOCK = 32
-"""Members one CPU core steps together. Per member, a member-minor step costs least from
+MEMBER_BLOCK = 48
+"""Most members one CPU core steps together. Per member, a member-minor step costs least from
 about 16 to 128 members and 1.35x more at 1024 (measured on the 2-core CI-class machine): a
-block's whole working set, ``[N//2, N, 2, 32]`` pair arrays included, then stays in the
-core's caches. Larger device batches run as a loop over blocks."""
+block's whole working set, ``[N//2, N, 2, 48]`` pair arrays included, then stays in the
+core's caches. Not a power of two: in blocks of 32 or 64 members every state array of the
+8-robot scenario is a multiple of 4 KiB (``[8, 2, 32]`` float64 is 4,096 bytes), and the
+1,024-member RK4 ensemble steps 1.1-1.25x fewer member-steps/s than in blocks of 24, 40, 48
+or 56 (fresh-process pairs, 1 and 2 devices; 31 and 33 are slower still: the vectors hold 8
+float64). The results are the same bit for bit in any block. Larger device batches run as a
+loop over blocks (:func:`member_block`)."""
+
+
+VECTOR_MEMBERS = 8
+"""Members per 512-bit vector of float64: :func:`member_block` rounds a block up to a multiple
+(an odd block of 31 or 33 members stepped 0.8-1.0x the member-steps/s of 32)."""
 
 
 MEMBER_BLOCKS = {"cpu": MEMBER_BLOCK}
@@ -72,17 +82,26 @@ escapes take 80,000-160,000 attempts to cover 0.1 s) otherwise held every slot o
 device until it stopped, finished members waiting unreplaced."""
 
 
-def member_block(per_device: int, backend: str | None = None) -> int:
+def member_block(per_device: int, backend: str | None = None, lanes: int = 1) -> int:
     """Members stepped together on one device of ``backend`` (default: JAX's), at most
-    ``per_device``."""
+    ``per_device``: the device's share in as few blocks of at most :data:`MEMBER_BLOCKS`'s
+    width as it takes, their count a multiple of ``lanes`` (the :func:`lane_count` that steps
+    them side by side, so that no lane waits on another's extra block) where each block keeps
+    a vector of members, each block rounded up to :data:`VECTOR_MEMBERS`. A device's 512
+    members: 11 blocks of 48 (528, 16 frozen padding); 128 members in 2 lanes: 4 blocks of 32."""
     override = os.environ.get("REGIONREACH_MEMBER_BLOCK", "")
     if override:
         if not override.isdigit() or int(override) < 1:
             raise ValueError(f"REGIONREACH_MEMBER_BLOCK: expected a positive integer, got {override!r}")
-        block = int(override)
-    else:
-        block = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
-    return max(1, min(block, per_device))
+        return max(1, min(int(override), per_device))
+    width = MEMBER_BLOCKS.get(backend or jax.default_backend(), per_device)
+    count = -(-per_device // width)
+    if lanes > 1 and per_device >= lanes * VECTOR_MEMBERS:
+        count = -(-count // lanes) * lanes
+    block = -(-per_device // count)
+    if count > 1:
+        block = -(-block // VECTOR_MEMBERS) * VECTOR_MEMBERS
+    return max(1, min(block, width, per_device))
 
 
 def queue_block(per_device: int, backend: str | None = None) -> int:
@@ -155,6 +174,11 @@ def _pad_members(params: Params, total: int) -> Params:
 
 
 def dispatch_lanes(blocks: int, mesh=None, backend: str | None = None) -> int:
+    """``blocks`` member blocks' :func:`lane_count`, at most one lane per block."""
+    return max(1, min(lane_count(mesh, backend), blocks))
+
+
+def lane_count(mesh=None, backend: str | None = None) -> int:
     """Independent lanes of member blocks that :func:`run_members`, :func:`run_queue` and the
     tuner's ``population.Engine`` run side by side.
 
@@ -164,21 +188,38 @@ def dispatch_lanes(blocks: int, mesh=None, backend: str | None = None) -> int:
     per core, each lane's segments run by a thread of its own (measured, 1,024 members of the
     paper preset over 0.9 s on 2 cores, fresh-process pairs: 1.87x the member-steps/s of one
     lane; two devices instead, 1.8x). One lane where the process chose its devices
-    (``--xla_force_host_platform_device_count``: the CLI's one per core, Dask's workers), off
-    a CPU, or with fewer than two blocks. ``REGIONREACH_LANES=K`` overrides. A member's
-    arithmetic does not depend on its lane: the results are the same, bit for bit.
+    (``--xla_force_host_platform_device_count``: the CLI's one per core, Dask's workers) and
+    off a CPU; :func:`dispatch_lanes` uses no more lanes than blocks. ``REGIONREACH_LANES=K``
+    overrides. A member's arithmetic does not depend on its lane: the results are the same,
+    bit for bit.
     """
     override = os.environ.get("REGIONREACH_LANES", "")
     if override:
         if not override.isdigit() or int(override) < 1:
             raise ValueError(f"REGIONREACH_LANES: expected a positive integer, got {override!r}")
-        return max(1, min(int(override), blocks))
+        return int(override)
     devices = len(jax.local_devices()) if mesh is None else mesh.devices.size
     chose_devices = "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "")
     if (backend or jax.default_backend()) != "cpu" or devices > 1 or chose_devices:
         return 1
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, min(cores, blocks))
+    return host_cores()
+
+
+def host_cores() -> int:
+    """The CPU cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def compile_side_by_side(lowered: list) -> list:
+    """``[program.compile() for program in lowered]``, each in a thread of its own (lowered,
+    traced, in the caller's thread). XLA compiles a program on one core and releases the GIL
+    meanwhile: two programs compiled together took 3.6 s against 4.7 s one after the other
+    (a fixed-step and an adaptive rollout of ``paper-stabilized``, 2 cores). A compiled
+    program fills the jit cache, so the calls that follow do not compile again."""
+    if len(lowered) < 2:
+        return [program.compile() for program in lowered]
+    with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+        return list(pool.map(lambda program: program.compile(), lowered))
 
 
 def _joined(lanes: list):
@@ -213,13 +254,14 @@ def run_members(
     block_size: int | None = None,
     active: int | None = None,
     keep_last: bool = False,
+    compile_after_stops: tuple | None = None,
 ):
     """Run a member-minor ensemble to the end (or until every member stopped).
 
     The physics is written for trailing ensemble axes, so this is the single-run code with
     wider arrays: no ``vmap``, the member axis is the minor, vectorised one. Members are split
     evenly over the local devices and stepped ``block_size`` at a time (default
-    :func:`member_block`: 32 on a CPU, a device's whole share elsewhere; padded with copies of
+    :func:`member_block`: at most 48 on a CPU, a device's whole share elsewhere; padded with copies of
     the last member where the count does not divide); on a single CPU device, the blocks run
     in :func:`dispatch_lanes` side by side. Stopped members are frozen; a block whose members
     have all stopped skips its remaining steps, and the host stops stepping once every
@@ -230,7 +272,10 @@ def run_members(
 
     ``active``: only the first ``active`` members matter (the caller padded the rest); padding
     members, the caller's and the device split's, start frozen, so a block of padding costs
-    nothing.
+    nothing. ``compile_after_stops = (count, programs)``: once ``count`` members have stopped
+    (diverged or crossed the barrier), ``programs()``' lowered programs compile in a thread
+    beside the run, which waits for them before it returns (the recheck's
+    :func:`queue_programs`: the queue then finds them compiled).
 
     Returns:
       metrics with a trailing member axis (one entry per member given); with ``keep_last``
@@ -254,29 +299,71 @@ def run_members(
     blocks = -(-total // min(segments, total))
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
 
-    def run_lane(stop, lane_params, carry):
+    early = _CompileAfterStops(compile_after_stops, lanes)
+
+    def run_lane(stop, lane_params, carry, lane=0):
         for _ in range(-(-total // blocks)):
             if stop.is_set():
                 break
             carry = _ensemble_segment(lane_params, carry, **options)
             # Reading the flags blocks: no pile-up of dispatched segments.
+            early.count(lane, carry)
             if _finished(cfg, carry).all():
                 break
         return carry
 
-    if lanes == 1:
-        carries = [run_lane(threading.Event(), lane_params[0], carries[0])]
-    else:
-        # One thread per lane (the runtime runs one device's dispatches one after another, a
-        # thread's call while the others wait on theirs); compiled first, so that the
-        # threads do not each compile the segment.
-        _ensemble_segment.lower(lane_params[0], carries[0], **options).compile()
-        carries = side_by_side(run_lane, list(zip(lane_params, carries)))
+    # The segment and the summary compiled together, first: the threads of the lanes then
+    # do not each compile the segment.
+    compile_side_by_side(
+        [
+            _ensemble_segment.lower(lane_params[0], carries[0], **options),
+            metrics.summarize_jit.lower(lane_params[0], carries[0], cfg=cfg),
+        ]
+    )
+    with early:
+        if lanes == 1:
+            carries = [run_lane(threading.Event(), lane_params[0], carries[0])]
+        else:
+            # One thread per lane: the runtime runs one device's dispatches one after another,
+            # a thread's call while the others wait on theirs.
+            carries = side_by_side(run_lane, [(*args, k) for k, args in enumerate(zip(lane_params, carries))])
     summaries = _joined([metrics.summarize_jit(p, c, cfg=cfg) for p, c in zip(lane_params, carries)])
     summary = jax.tree.map(lambda leaf: leaf[..., :batch], summaries)
     if not keep_last:
         return summary
     return summary, LastStates(cfg, tuple(lane_params), tuple(carries), batch)
+
+
+class _CompileAfterStops:
+    """:func:`run_members`' ``compile_after_stops``: counts each lane's stopped members after
+    its segments and starts the compile, once, when they reach the count. A context: on exit
+    it waits for the compile, so that no thread outlives the run."""
+
+    def __init__(self, request: tuple | None, lanes: int):
+        self.threshold, self.programs = request if request else (0, None)
+        self.stopped = [0] * lanes
+        self.lock = threading.Lock()
+        self.pool = self.future = None
+
+    def count(self, lane: int, carry: integrate.Carry) -> None:
+        if self.programs is None or self.future is not None:
+            return
+        status = np.asarray(carry.monitors.status)
+        self.stopped[lane] = int(np.isin(status, (integrate.DIVERGED, integrate.BARRIER_CROSSED)).sum())
+        with self.lock:
+            if self.future is None and sum(self.stopped) >= self.threshold:
+                self.pool = concurrent.futures.ThreadPoolExecutor(1)
+                self.future = self.pool.submit(lambda: compile_side_by_side(self.programs()))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        if self.pool is not None:
+            self.pool.shutdown(wait=True)
+            if exc[0] is None:
+                self.future.result()  # its error, if any, is the caller's
+        return False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -301,13 +388,14 @@ def _member_layout(batch: int, block_size: int | None = None, queue: bool = Fals
     fewer), ``size`` members in all (padded to whole blocks on every device), ``block`` per
     member block (default :func:`member_block`, or :func:`queue_block` for a ``queue``)."""
     devices = jax.local_devices()[:batch]  # fewer members than devices: one each
+    mesh = jax.sharding.Mesh(np.array(devices), ("members",))
     per_device = -(-batch // len(devices))
     if block_size:
         block = min(block_size, per_device)
     else:
-        block = queue_block(per_device) if queue else member_block(per_device)
+        block = queue_block(per_device) if queue else member_block(per_device, lanes=lane_count(mesh))
     per_device = -(-per_device // block) * block
-    return jax.sharding.Mesh(np.array(devices), ("members",)), per_device * len(devices), block
+    return mesh, per_device * len(devices), block
 
 
 def _on_mesh(params: Params, mesh) -> Params:
@@ -400,26 +488,56 @@ def run_queue(
     Each member takes the steps of its own run whatever its slot, lane and block-mates, so
     the metrics equal :func:`run_members`' (to round-off). Returns the same dict (no stiffness).
     """
-    batch = jax.tree.leaves(params)[-1].shape[-1]
-    active = batch if active is None else active
     params = jax.tree.map(np.asarray, params)  # gathered on the host at every refill
+    active, mesh, size, lanes, options = _queue_layout(cfg, params, slots, segments, active, block_size)
+    # Interleaved, so that every lane gets its share of the first (often slowest) members.
+    starts = [_queue_start(cfg, params, list(range(k, active, lanes)), mesh, size) for k in range(lanes)]
+    lane = functools.partial(_queue_lane, cfg, params, mesh=mesh, options=options)
+    # Compiled once, here, together: not once per thread (nothing to do where
+    # queue_programs compiled them already).
+    compile_side_by_side(_queue_programs(cfg, *starts[0][:2], options))
+    if lanes == 1:
+        results = lane(threading.Event(), *starts[0])
+    else:
+        parts = side_by_side(lane, starts)
+        results = {member: row for part in parts for member, row in part.items()}
+    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
+
+
+def queue_programs(
+    cfg: Config,
+    params: Params,
+    *,
+    slots: int,
+    segments: int = 10,
+    active: int | None = None,
+    block_size: int | None = None,
+) -> list:
+    """The programs :func:`run_queue` with these arguments compiles first (its segment and
+    summary), lowered, to compile early, beside other work (``run_members(compile_after_stops=...)``):
+    only the members' shapes count, so any ``active`` members will do."""
+    params = jax.tree.map(np.asarray, params)
+    active, mesh, size, _, options = _queue_layout(cfg, params, slots, segments, active, block_size)
+    slot_params, carry = _queue_start(cfg, params, list(range(active)), mesh, size)[:2]
+    return _queue_programs(cfg, slot_params, carry, options)
+
+
+def _queue_layout(cfg: Config, params: Params, slots: int, segments: int, active, block_size):
+    """``(active, mesh, size, lanes, options)`` of :func:`run_queue`."""
+    active = jax.tree.leaves(params)[-1].shape[-1] if active is None else active
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
     lanes = dispatch_lanes(-(-active // block), mesh)
     total = integrate.num_blocks(cfg)
     blocks = -(-total // min(segments, total))
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
-    # Interleaved, so that every lane gets its share of the first (often slowest) members.
-    starts = [_queue_start(cfg, params, list(range(k, active, lanes)), mesh, size) for k in range(lanes)]
-    lane = functools.partial(_queue_lane, cfg, params, mesh=mesh, options=options)
-    if lanes == 1:
-        results = lane(threading.Event(), *starts[0])
-    else:
-        slot_params, carry = starts[0][:2]  # compiled once, here: not once per thread
-        _ensemble_segment.lower(slot_params, carry, **options).compile()
-        metrics.summarize_jit.lower(slot_params, carry, cfg=cfg).compile()
-        parts = side_by_side(lane, starts)
-        results = {member: row for part in parts for member, row in part.items()}
-    return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
+    return active, mesh, size, lanes, options
+
+
+def _queue_programs(cfg: Config, slot_params: Params, carry: integrate.Carry, options: dict) -> list:
+    return [
+        _ensemble_segment.lower(slot_params, carry, **options),
+        metrics.summarize_jit.lower(slot_params, carry, cfg=cfg),
+    ]
 
 
 def _queue_start(cfg: Config, params: Params, waiting: list, mesh, size: int):
@@ -504,6 +622,9 @@ __all__ = [
     "QUEUE_BLOCK",
     "queue_block",
     "dispatch_lanes",
+    "lane_count",
+    "compile_side_by_side",
+    "queue_programs",
     "run_members",
     "run_queue",
     "stack_members",

@@ -308,10 +308,13 @@ class Engine:
         lanes = size * self.per_member
         devices = jax.local_devices()[:lanes]
         per_device = -(-lanes // len(devices))
-        chosen = spec.population.block_size if spec.population else None
-        self.block_size = min(chosen, per_device) if chosen else ensemble.member_block(per_device)
-        per_device = -(-per_device // self.block_size) * self.block_size
         self.mesh = jax.sharding.Mesh(np.array(devices), ("members",))
+        chosen = spec.population.block_size if spec.population else None
+        if chosen:
+            self.block_size = min(chosen, per_device)
+        else:
+            self.block_size = ensemble.member_block(per_device, lanes=ensemble.lane_count(self.mesh))
+        per_device = -(-per_device // self.block_size) * self.block_size
         # On one CPU device, the blocks in a thread per core (ensemble.dispatch_lanes).
         self.threads = ensemble.dispatch_lanes(per_device // self.block_size, self.mesh)
         per_device = -(-per_device // (self.threads * self.block_size)) * self.threads * self.block_size

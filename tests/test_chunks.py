@@ -83,12 +83,17 @@ def test_racing_writers_of_one_chunk_write_it_once(etas, reference, tmp_path):
     assert sw.collect(etas, tmp_path) == reference[0] and not list(tmp_path.rglob("*.tmp"))
 
 
-def test_other_setups_are_refused_never_mixed(etas, tmp_path):
+def test_other_setups_are_refused_never_mixed(etas, tmp_path, monkeypatch):
     sw.plan(etas, tmp_path, chunk_size=CHUNK, devices={"backend": "cpu", "local_devices": 2})
     with pytest.raises(ValueError, match=r"device layout .*'local_devices': 2.*never mixed"):
         sw.run_chunk(etas, tmp_path, 0)  # this process has 1 device
     with pytest.raises(ValueError, match="device layout"):
         sw.plan(etas, tmp_path, chunk_size=CHUNK)
+    sw.plan(etas, tmp_path / "blocks", chunk_size=CHUNK)  # blocks of 2
+    monkeypatch.setenv("REGIONREACH_MEMBER_BLOCK", "1")
+    with pytest.raises(ValueError, match=r"the same member block \(REGIONREACH_MEMBER_BLOCK=2\)"):
+        sw.plan(etas, tmp_path / "blocks", chunk_size=CHUNK)
+    monkeypatch.delenv("REGIONREACH_MEMBER_BLOCK")
     with pytest.raises(ValueError, match=r"dtype float64 \(here: float32\)"):
         sw.plan(
             etas, tmp_path, chunk_size=CHUNK, dtype="float32", devices={"backend": "cpu", "local_devices": 2}

@@ -138,8 +138,28 @@ def test_a_sweep_member_that_breaks_a_joint_rule_is_named():
 
 def test_member_blocks_per_backend_and_the_override(monkeypatch):
     monkeypatch.delenv("REGIONREACH_MEMBER_BLOCK", raising=False)
-    assert ensemble.member_block(512, "cpu") == ensemble.MEMBER_BLOCK
+    assert ensemble.member_block(512, "cpu") == ensemble.MEMBER_BLOCK == 48  # 11 blocks: 528 members
     assert ensemble.member_block(10, "cpu") == 10  # never wider than a device's share
+    # As few blocks as the width allows, each a whole number of vectors; in two lanes an even
+    # count of blocks, so that neither lane waits on the other's extra one.
+    assert ensemble.member_block(100, "cpu") == 40  # 3 blocks of 34 -> 40 (120 members)
+    assert ensemble.member_block(128, "cpu", lanes=2) == 32  # 3 blocks -> 4
+    assert ensemble.member_block(1024, "cpu", lanes=2) == 48  # 22 blocks, 11 a lane
+    assert ensemble.member_block(40, "cpu", lanes=2) == 24  # 2 blocks of 20 -> 24
+    assert ensemble.member_block(12, "cpu", lanes=2) == 12  # under a vector a lane: one block
+
+    def lane_width(per_device, lanes, block):  # members a lane steps, its blocks one after another
+        count = -(-per_device // block)
+        return -(-count // min(lanes, count)) * block
+
+    for per_device in range(1, 300):
+        for lanes in (1, 2, 3):
+            block = ensemble.member_block(per_device, "cpu", lanes)
+            assert 1 <= block <= min(per_device, ensemble.MEMBER_BLOCK)
+            assert block == per_device or block % ensemble.VECTOR_MEMBERS == 0
+            # Never a longer lane than in blocks of the whole width.
+            widest = lane_width(per_device, lanes, ensemble.MEMBER_BLOCK)
+            assert lane_width(per_device, lanes, block) <= widest
     assert ensemble.member_block(512, "gpu") == 512  # an accelerator steps its whole share at once
     assert chunks.device_layout(1024, "gpu", 2)["member_block"] == 512
     # The recheck queue's narrower block on a CPU; a layout records it only for a recheck.

@@ -124,7 +124,7 @@ def test_bad_population_settings_get_clear_errors(extra, message):
 
 def test_the_member_block_is_the_files_or_the_sweeps():
     """A file's block_size is kept (at most a device's share); without one the tuner steps
-    members in the sweeps' blocks (``ensemble.member_block``: 32 on a CPU, a GPU's whole share)."""
+    members in the sweeps' blocks (``ensemble.member_block``: at most 48 on a CPU, a GPU's whole share)."""
     from regionreach_jax import ensemble
 
     def share(members):  # members per device, as the engine splits them
@@ -134,10 +134,9 @@ def test_the_member_block_is_the_files_or_the_sweeps():
     del unset["population"]["block_size"]
     spec = tune_lib.parse_tune(unset)
     assert spec.population.block_size is None
-    assert pop.Engine(spec, 80, jnp.float64).block_size == ensemble.member_block(share(80))
-    assert (
-        ensemble.member_block(40, "cpu") == ensemble.MEMBER_BLOCK and ensemble.member_block(40, "gpu") == 40
-    )
+    lanes = ensemble.lane_count()
+    assert pop.Engine(spec, 80, jnp.float64).block_size == ensemble.member_block(share(80), lanes=lanes)
+    assert ensemble.member_block(80, "cpu") == 40 and ensemble.member_block(80, "gpu") == 80
     assert pop.Engine(tune_lib.parse_tune(tune_data()), 3, jnp.float64).block_size == min(2, share(3))
 
 
