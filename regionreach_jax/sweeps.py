@@ -57,7 +57,14 @@ from .chunks import (
     write_table,
 )
 from .controller import Params
-from .ensemble import metric_rows, queue_block, run_members, run_queue, stack_members
+from .ensemble import (
+    metric_rows,
+    queue_block,
+    queue_programs,
+    run_members,
+    run_queue,
+    stack_members,
+)
 from .executors import slurm_process
 from .scenario import PRESETS, Scenario, load_scenario, preset
 
@@ -584,7 +591,20 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     cfg = spec.base.config()
     padded = indices + [indices[0]] * (chunk - len(indices))
     params = member_params(spec, padded, dtype)
-    batched, last = run_members(cfg, params, keep_last=True)  # last: for the recheck's hints
+    early = None
+    if spec.recheck is not None:
+        # The recheck's queue compiled beside the RK4 run once as many members have stopped
+        # as the queue has slots: the queue will then have these shapes (any members') and
+        # finds its programs compiled; a sweep with fewer stops compiles nothing early
+        # (measured, 512 stabilised members, cold, fresh-process pairs: 30.3 s against 31.9).
+        slots = _recheck_batch(chunk)
+        recheck_cfg = spec.recheck_scenario().config()
+        early = (
+            slots,
+            lambda: queue_programs(recheck_cfg, member_params(spec, padded[:slots], dtype), slots=slots),
+        )
+    # The chunk's padding frozen (not counted as stops); last: for the recheck's hints.
+    batched, last = run_members(cfg, params, active=len(indices), keep_last=True, compile_after_stops=early)
     rows = [_member_row(spec, i, m) for i, m in zip(indices, metric_rows(batched, metrics.fixed_dt(cfg)))]
     if spec.recheck is None:
         return rows

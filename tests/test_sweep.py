@@ -497,3 +497,33 @@ def test_the_recheck_queues_the_earliest_rk4_stops_first(monkeypatch):
     assert [row["member"] for row in rows] == [0, 1, 2, 3]
     assert [row["rk4_event_time"] for row in rows[1:]] == pytest.approx([0.005, 0.001, 0.002])
     assert [row["rechecked"] for row in rows] == [False, True, True, True]
+
+
+def test_the_recheck_queue_compiled_early_is_the_one_it_runs(monkeypatch):
+    """Once as many members have stopped under RK4 as the recheck's queue has slots, the
+    queue's programs compile beside the rest of the RK4 run (``ensemble.queue_programs``):
+    the very programs the queue then runs (so it compiles nothing more), and the same rows.
+    With fewer stops nothing compiles early."""
+    lowered = []
+    real = ensemble.compile_side_by_side
+
+    def spy(programs):
+        lowered.append([program.as_text() for program in programs])
+        return real(programs)
+
+    monkeypatch.setattr(ensemble, "compile_side_by_side", spy)
+
+    def sweep(thresholds):
+        lowered.clear()
+        axes = {"options.divergence_threshold": {"values": thresholds}}
+        return sw.sweep(sw.with_recheck(spec(mode="zip", axes=axes)), chunk_size=CHUNK, progress=False)
+
+    full = [2.05, 2.0005, 2.02, 2.01]  # every member diverges under RK4: a full queue
+    early = sweep(full)
+    assert [len(programs) for programs in lowered] == [2, 2, 2]  # RK4's, the queue's early, the queue's
+    rk4, queued_early, queue = lowered
+    assert queue == queued_early != rk4 and all(row["rechecked"] for row in early)
+    sweep([1e8, 2.05, 2.0005, 2.02])  # 3 stops, 4 slots
+    assert [len(programs) for programs in lowered] == [2, 2]
+    monkeypatch.setattr(sw, "queue_programs", lambda *args, **kwargs: [])  # nothing early
+    assert sweep(full) == early
