@@ -37,7 +37,8 @@ demo: $(STAMP)
 # that evening 362 fast 7.2 min, slow 4.1 min, 11.4 min for the test command; late that
 # night 364 fast 7.1 min, slow 4.3 min, 11.6 min with the venv. On 2026-12-22 (512-bit
 # vectors, a lane of member blocks per core in each worker): 370 fast 5.2 min, slow 3.4 min
-# (20), 8.7 min for the test command on a clean clone.
+# (20), 8.7 min for the test command on a clean clone. On 2026-12-25 (a slower hour: the
+# demo 48 s against 38): 371 fast 7.1 min, slow 4.4 min (20), 11.7 min with the venv.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
