@@ -70,7 +70,8 @@ QUEUE_BLOCK = 16
 """Member block of :func:`run_queue` on a CPU. The queue packs its running members into each
 device's first blocks, so a narrower block lets a member left running alone step 16 lanes,
 not 32 (measured, 64 slots on 2 cores, warm: the stabilised sweep's 131 RK4 stops 19.5 s at
-16, 26.7 s at 8, 31.8 s at 32; 64 literal escapes 4.8, 4.8, 5.8 s). A sweep's recheck gives
+16, 26.7 s at 8, 31.8 s at 32; 64 literal escapes 4.8, 4.8, 5.8 s; cold, the whole 512-member
+recheck sweep 29.5-30.4 s at 12, 31.8-32.0 s at 24, 30.1-30.5 s at 16). A sweep's recheck gives
 each device one such block of slots (``sweeps._recheck_batch``): with two, the loop over a
 device's blocks compiled into the kernel too, 3-4 s more of compile for the same attempts."""
 
