@@ -505,25 +505,18 @@ def run_queue(
     return {k: np.stack([results[i][k] for i in range(active)], axis=-1) for k in results[0]}
 
 
-def queue_programs(
-    cfg: Config,
-    params: Params,
-    *,
-    slots: int,
-    segments: int = 10,
-    active: int | None = None,
-    block_size: int | None = None,
-) -> list:
-    """The programs :func:`run_queue` with these arguments compiles first (its segment and
-    summary), lowered, to compile early, beside other work (``run_members(compile_after_stops=...)``):
-    only the members' shapes count, so any ``active`` members will do."""
+def queue_programs(cfg: Config, params: Params, *, slots: int) -> list:
+    """The programs ``run_queue(cfg, params, slots=slots)`` compiles first (its segment and
+    summary; its default segments and block, at least ``slots`` members active), lowered, to
+    compile early, beside other work (``run_members(compile_after_stops=...)``): only the
+    members' shapes count, so any ``slots`` members will do."""
     params = jax.tree.map(np.asarray, params)
-    active, mesh, size, _, options = _queue_layout(cfg, params, slots, segments, active, block_size)
+    active, mesh, size, _, options = _queue_layout(cfg, params, slots)
     slot_params, carry = _queue_start(cfg, params, list(range(active)), mesh, size)[:2]
     return _queue_programs(cfg, slot_params, carry, options)
 
 
-def _queue_layout(cfg: Config, params: Params, slots: int, segments: int, active, block_size):
+def _queue_layout(cfg: Config, params: Params, slots: int, segments: int = 10, active=None, block_size=None):
     """``(active, mesh, size, lanes, options)`` of :func:`run_queue`."""
     active = jax.tree.leaves(params)[-1].shape[-1] if active is None else active
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)

@@ -593,12 +593,11 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     params = member_params(spec, padded, dtype)
     early = None
     if spec.recheck is not None:
+        slots, recheck_cfg = _recheck_batch(chunk), spec.recheck_scenario().config()
         # The recheck's queue compiled beside the RK4 run once as many members have stopped
         # as the queue has slots: the queue will then have these shapes (any members') and
         # finds its programs compiled; a sweep with fewer stops compiles nothing early
         # (measured, 512 stabilised members, cold, fresh-process pairs: 30.3 s against 31.9).
-        slots = _recheck_batch(chunk)
-        recheck_cfg = spec.recheck_scenario().config()
         early = (
             slots,
             lambda: queue_programs(recheck_cfg, member_params(spec, padded[:slots], dtype), slots=slots),
@@ -622,8 +621,6 @@ def run_chunk_rows(spec: SweepSpec, indices: list[int], chunk: int, dtype) -> li
     # the members RK4 stops earliest take the most adaptive attempts (on the stabilised
     # sweep's 131 stops, rank correlation -0.72; the slowest stopped at the first event).
     stops.sort(key=lambda k: _earliest_first(rows[k]["event_time"]))
-    recheck_cfg = spec.recheck_scenario().config()
-    slots = _recheck_batch(chunk)
     # Padded to whole slot sets: few distinct shapes, few compiles of the member gather.
     members = [indices[k] for k in stops]
     members += [members[-1]] * (-len(members) % slots)
