@@ -23,6 +23,11 @@ the table gives the median and the spread (min-max) of the rounds. Every row has
 ratios) and ``paired_ratio`` (the median of the pairs' own ratios, every round's pooled:
 this VM's speed moves in phases of seconds, which a ratio of two best times does not see).
 
+Fresh memory: ``faults`` and ``sys s`` are the minor page faults and the system seconds of
+one more gradient call after the timed ones (the JSON has the forward's too). The stored
+residuals are one temporary that XLA:CPU maps afresh at every call, so each of its pages
+faults and is zeroed once per call: a cost of the gradient that no instruction count shows.
+
 Instructions (single-run rows): the largest loop body of the compiled forward and of the
 compiled gradient (the reverse pass's step), counted by ``step_cost.loop_body_counts``
 (a stage loop counts once per stage); on XLA:CPU they, not the flops, set a small step's cost.
@@ -114,6 +119,16 @@ def run_batched(steps: int, members: int, chunk: int | str, repeats: int) -> dic
     }
 
 
+def _fresh_memory(call) -> tuple[int, float]:
+    """``(minor page faults, system seconds)`` of one more call: the pages it touched for
+    the first time (XLA:CPU maps a large temporary, such as a stored gradient's residuals,
+    afresh at every call, and the kernel zeroes each page on its first touch)."""
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    call()
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    return after.ru_minflt - before.ru_minflt, after.ru_stime - before.ru_stime
+
+
 def _forward_and_gradient(forward, gradient, repeats: int) -> dict:
     """Each call's first run (its compile) and then ``repeats`` forward-then-gradient pairs:
     best times, their ratio, and each pair's ratio (``forward``/``gradient`` block)."""
@@ -124,7 +139,10 @@ def _forward_and_gradient(forward, gradient, repeats: int) -> dict:
         compiles.append(time.perf_counter() - t0)
     forward_times, gradient_times = paired_times(forward, gradient, repeats)
     fwd, grad = min(forward_times), min(gradient_times)
+    faults = {name: _fresh_memory(call) for name, call in (("forward", forward), ("gradient", gradient))}
     return {
+        **{f"{name}_minor_faults": count for name, (count, _) in faults.items()},
+        **{f"{name}_system_s": seconds for name, (_, seconds) in faults.items()},
         "forward_s": fwd,
         "gradient_s": grad,
         "ratio": grad / fwd,
@@ -199,6 +217,7 @@ def _summary(runs: list[dict]) -> dict:
         return runs[0]
     row = dict(good[0])
     timed = ["forward_s", "gradient_s", "forward_compile_s", "gradient_compile_s", "peak_rss_mb"]
+    timed += ["gradient_minor_faults", "gradient_system_s"]
     if "forward_per_member_s" in row:
         timed += ["forward_per_member_s", "gradient_per_member_s"]
     row["ratio"] = statistics.median(run["gradient_s"] / run["forward_s"] for run in good)
@@ -225,7 +244,8 @@ def _line(name: str, row: dict) -> str:
     return (
         f"{name:<10}{row['steps']:>7}{row['members']:>5}{str(row['checkpoint']):>6}{row['forward_s']:>10.3f}"
         f"{row['gradient_s']:>10.3f}{row['ratio']:>7.2f} ({ratio['min']:.2f}-{ratio['max']:.2f})"
-        f"{counts}{row['gradient_compile_s']:>9.1f}{row['peak_rss_mb']:>8.0f}{pairs}"
+        f"{counts}{row['gradient_compile_s']:>9.1f}{row['peak_rss_mb']:>8.0f}"
+        f"{row['gradient_minor_faults']:>9.0f}{row['gradient_system_s']:>7.3f}{pairs}"
     )
 
 
@@ -274,7 +294,8 @@ def main(argv=None) -> dict:
         f"medians of {args.rounds} rounds (fresh processes, checkouts interleaved), ratio spread in brackets"
     )
     head = f"{'checkout':<10}{'steps':>7}{'mem':>5}{'ckpt':>6}{'fwd s':>10}{'grad s':>10}{'ratio':>7}{'':>12}"
-    print(head + f"{'fwd ins':>6}{'bwd ins':>8}{'comp s':>8}{'peak MB':>8}  paired ratio")
+    tail = f"{'fwd ins':>6}{'bwd ins':>8}{'comp s':>8}{'peak MB':>8}{'faults':>9}{'sys s':>7}  paired ratio"
+    print(head + tail)
     rows = []
     for flags, env, (steps, members, checkpoint) in cases:
         runs = {name: [] for name in checkouts}
