@@ -15,11 +15,12 @@ The modules hold one job each: ``scenario`` (scenario files, presets), ``simulat
 ``chunks`` and ``executors`` (a sweep's folder and where its chunks run), ``tuning`` (tune
 files, the loss), ``population`` (the tuner), ``integrate`` and ``solvers`` (the
 time-stepping core), ``controller``, ``robots``, ``graph``, ``regions``, ``collision``,
-``neighbors`` (the model). Importing the package sets one XLA:CPU option (``xla_setup``: a
-time-stepping loop compiled as one kernel), so import it before running JAX computations.
+``neighbors`` (the model). Importing the package sets XLA:CPU options (``xla_setup``: a
+time-stepping loop compiled as one kernel), so import it before running JAX computations;
+``malloc_setup`` holds opt-in glibc malloc options (large temporaries reuse their memory).
 """
 
-from . import xla_setup  # noqa: F401  (first: sets an XLA option before JAX's backend starts)
+from . import malloc_setup, xla_setup  # noqa: F401  (first: before JAX's backend and threads start)
 from .controller import Config, InitialConditions, Params, State, closed_loop, initial_state
 from .graph import Graph, lambda_min, make_graph
 from .integrate import STATUS_NAMES, Carry, Monitors, init_carry, rk4, rollout
