@@ -38,7 +38,8 @@ demo: $(STAMP)
 # night 364 fast 7.1 min, slow 4.3 min, 11.6 min with the venv. On 2026-12-22 (512-bit
 # vectors, a lane of member blocks per core in each worker): 370 fast 5.2 min, slow 3.4 min
 # (20), 8.7 min for the test command on a clean clone. On 2026-12-25 (a slower hour: the
-# demo 48 s against 38): 371 fast 7.1 min, slow 4.4 min (20), 11.7 min with the venv.
+# demo 48 s against 38): 371 fast 7.1 min, slow 4.4 min (20), 11.7 min with the venv;
+# later (d44a00e) 373 fast 6.8 min, slow 4.3 min, 11.3 min with the venv.
 # The slow run's critical path is the quick reproduction report (about 3.5 min).
 TEST_WORKERS ?= 2
 test: $(STAMP)
