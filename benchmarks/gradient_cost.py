@@ -25,8 +25,9 @@ this VM's speed moves in phases of seconds, which a ratio of two best times does
 
 Fresh memory: ``faults`` and ``sys s`` are the minor page faults and the system seconds of
 one more gradient call after the timed ones (the JSON has the forward's too). The stored
-residuals are one temporary that XLA:CPU maps afresh at every call, so each of its pages
-faults and is zeroed once per call: a cost of the gradient that no instruction count shows.
+residuals are one temporary that XLA:CPU's worker thread mallocs at every call, and glibc
+maps it afresh (``regionreach_jax/malloc_setup.py``), so each of its pages faults and is
+zeroed once per call: a cost of the gradient that no instruction count shows.
 
 Instructions (single-run rows): the largest loop body of the compiled forward and of the
 compiled gradient (the reverse pass's step), counted by ``step_cost.loop_body_counts``
@@ -121,7 +122,7 @@ def run_batched(steps: int, members: int, chunk: int | str, repeats: int) -> dic
 
 def _fresh_memory(call) -> tuple[int, float]:
     """``(minor page faults, system seconds)`` of one more call: the pages it touched for
-    the first time (XLA:CPU maps a large temporary, such as a stored gradient's residuals,
+    the first time (a large temporary, such as a stored gradient's residuals, is mapped
     afresh at every call, and the kernel zeroes each page on its first touch)."""
     before = resource.getrusage(resource.RUSAGE_SELF)
     call()

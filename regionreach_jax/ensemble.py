@@ -247,11 +247,21 @@ def side_by_side(lane, lanes_args: list) -> list:
             raise
 
 
+SEGMENTS = 10
+"""Segments a run is cut into by default (:func:`run_members`, :func:`run_queue`): the host
+reads the stop flags between them."""
+
+
+def _save_blocks_per_segment(total: int, segments: int) -> int:
+    """Save blocks per segment for ``total`` blocks in at most ``segments`` segments."""
+    return -(-total // min(segments, total))
+
+
 def run_members(
     cfg: Config,
     params: Params,
     *,
-    segments: int = 10,
+    segments: int = SEGMENTS,
     block_size: int | None = None,
     active: int | None = None,
     keep_last: bool = False,
@@ -297,7 +307,7 @@ def run_members(
         _started(cfg, p, frozen[k * per_lane : (k + 1) * per_lane], mesh) for k, p in enumerate(lane_params)
     ]
     total = integrate.num_blocks(cfg)
-    blocks = -(-total // min(segments, total))
+    blocks = _save_blocks_per_segment(total, segments)
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh)
 
     early = _CompileAfterStops(compile_after_stops, lanes)
@@ -474,7 +484,7 @@ def run_queue(
     params: Params,
     *,
     slots: int,
-    segments: int = 10,
+    segments: int = SEGMENTS,
     active: int | None = None,
     block_size: int | None = None,
 ) -> dict:
@@ -516,13 +526,14 @@ def queue_programs(cfg: Config, params: Params, *, slots: int) -> list:
     return _queue_programs(cfg, slot_params, carry, options)
 
 
-def _queue_layout(cfg: Config, params: Params, slots: int, segments: int = 10, active=None, block_size=None):
+def _queue_layout(
+    cfg: Config, params: Params, slots: int, segments: int = SEGMENTS, active=None, block_size=None
+):
     """``(active, mesh, size, lanes, options)`` of :func:`run_queue`."""
     active = jax.tree.leaves(params)[-1].shape[-1] if active is None else active
     mesh, size, block = _member_layout(min(slots, active), block_size, queue=True)
     lanes = dispatch_lanes(-(-active // block), mesh)
-    total = integrate.num_blocks(cfg)
-    blocks = -(-total // min(segments, total))
+    blocks = _save_blocks_per_segment(integrate.num_blocks(cfg), segments)
     options = dict(cfg=cfg, blocks=blocks, block_size=block, mesh=mesh, attempt_cap=QUEUE_SEGMENT)
     return active, mesh, size, lanes, options
 

@@ -45,10 +45,11 @@ OPTIONS = {
     "M_TRIM_THRESHOLD": (M_TRIM_THRESHOLD, TRIM_THRESHOLD),
 }
 """``mallopt`` option -> (its number, the value set)."""
-TUNABLES = "glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=536870912"
+TUNABLES = ":".join(f"glibc.malloc.{name[2:].lower()}={value}" for name, (_, value) in OPTIONS.items())
 """The same options as a ``GLIBC_TUNABLES`` value, for the environment of a new process."""
 OPT_IN = "REGIONREACH_MALLOC"
-"""``REGIONREACH_MALLOC=reuse``: :func:`apply` when the package is imported."""
+"""``REGIONREACH_MALLOC=reuse``: :func:`apply` when the package is imported (unset or
+``default``: glibc's own settings)."""
 
 
 MALLOC_VARIABLES = frozenset(
@@ -87,5 +88,12 @@ def apply(environ=os.environ) -> dict[str, int]:
     return {name: value for name, (option, value) in OPTIONS.items() if libc.mallopt(option, value) == 1}
 
 
-APPLIED = apply() if os.environ.get(OPT_IN, "") == "reuse" else {}
+def _requested(environ) -> bool:
+    choice = environ.get(OPT_IN, "")
+    if choice not in ("", "default", "reuse"):
+        raise ValueError(f"{OPT_IN}: expected 'reuse' or 'default', got {choice!r}")
+    return choice == "reuse"
+
+
+APPLIED = apply() if _requested(os.environ) else {}
 """The options set when the package was imported (empty: none, the default)."""

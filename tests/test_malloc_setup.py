@@ -58,3 +58,9 @@ def test_a_users_own_malloc_settings_are_kept():
     assert malloc_setup.user_chose({"MALLOC_ARENA_MAX": "2"})
     assert malloc_setup.user_chose({"MALLOC_TRIM_THRESHOLD_": "0"})
     assert malloc_setup.apply({"MALLOC_ARENA_MAX": "2"}) == {}
+    assert malloc_setup.TUNABLES == (
+        "glibc.malloc.arena_max=1:glibc.malloc.mmap_max=0:glibc.malloc.trim_threshold=536870912"
+    )
+    assert malloc_setup._requested({}) is False and malloc_setup._requested({"REGIONREACH_MALLOC": "reuse"})
+    with pytest.raises(ValueError, match="REGIONREACH_MALLOC: expected 'reuse' or 'default', got 'yes'"):
+        malloc_setup._requested({"REGIONREACH_MALLOC": "yes"})
